@@ -1,0 +1,47 @@
+"""lmm-jax: the local mesh method of Lai, Liang and Zhao on point clouds, in JAX.
+
+Connectivity is built once on the host (:func:`build_rings`); every geometric quantity is a
+pure, differentiable JAX function of the points.
+"""
+
+from ._examples import embed, flat_torus, icosphere, planar_grid, random_ellipsoid, random_sphere
+from ._geometry import TriangleGeometry, triangle_geometry
+from ._integrals import area, integrate, pca_normals, volume
+from ._matrices import RingMatrix, mass_matrix
+from ._operators import divergence, gradient, laplacian
+from ._rings import (
+    REPAIR_ON_NORMAL,
+    REPAIR_ORIENTATION,
+    REPAIR_TIE,
+    REPAIR_UNCERTIFIED,
+    Rings,
+    build_rings,
+)
+
+__version__ = "0.1.0"
+
+__all__ = [
+    "Rings",
+    "build_rings",
+    "REPAIR_TIE",
+    "REPAIR_UNCERTIFIED",
+    "REPAIR_ORIENTATION",
+    "REPAIR_ON_NORMAL",
+    "TriangleGeometry",
+    "triangle_geometry",
+    "gradient",
+    "divergence",
+    "laplacian",
+    "RingMatrix",
+    "mass_matrix",
+    "integrate",
+    "area",
+    "volume",
+    "pca_normals",
+    "icosphere",
+    "random_sphere",
+    "flat_torus",
+    "random_ellipsoid",
+    "planar_grid",
+    "embed",
+]

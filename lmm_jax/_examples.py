@@ -1,0 +1,127 @@
+"""Built-in example clouds with known answers (spheres, tori, ellipsoids, planes)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+__all__ = [
+    "icosphere",
+    "random_sphere",
+    "flat_torus",
+    "random_ellipsoid",
+    "planar_grid",
+    "embed",
+]
+
+
+def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
+    t = (1.0 + 5.0**0.5) / 2.0
+    v = np.array(
+        [
+            [-1, t, 0], [1, t, 0], [-1, -t, 0], [1, -t, 0],
+            [0, -1, t], [0, 1, t], [0, -1, -t], [0, 1, -t],
+            [t, 0, -1], [t, 0, 1], [-t, 0, -1], [-t, 0, 1],
+        ],
+        dtype=np.float64,
+    )  # fmt: skip
+    f = np.array(
+        [
+            [0, 11, 5], [0, 5, 1], [0, 1, 7], [0, 7, 10], [0, 10, 11],
+            [1, 5, 9], [5, 11, 4], [11, 10, 2], [10, 7, 6], [7, 1, 8],
+            [3, 9, 4], [3, 4, 2], [3, 2, 6], [3, 6, 8], [3, 8, 9],
+            [4, 9, 5], [2, 4, 11], [6, 2, 10], [8, 6, 7], [9, 8, 1],
+        ]
+    )  # fmt: skip
+    return v / np.linalg.norm(v, axis=1, keepdims=True), f
+
+
+def icosphere(nu: int, *, return_faces: bool = False):
+    """Class-I geodesic icosahedral grid on the unit sphere (the paper's uniform spheres).
+
+    Each icosahedron face is split into ``nu**2`` triangles by the barycentric grid
+    ``(a, b, c) / nu`` with ``a + b + c = nu``, and the grid points are projected radially to
+    the sphere. The result has ``10 * nu**2 + 2`` points (1002, 1962, 4002, 7842, 16002 for
+    ``nu`` = 10, 14, 20, 28, 40), float64, shape ``(N, 3)``.
+
+    With ``return_faces=True`` also returns the grid's own triangles, ``(20 * nu**2, 3)``
+    int64, oriented outward.
+    """
+    if isinstance(nu, bool) or not isinstance(nu, (int, np.integer)) or nu < 1:
+        raise TypeError(f"nu must be a positive integer, got {nu!r}")
+    v, f = _icosahedron()
+    a, b = np.meshgrid(np.arange(nu + 1), np.arange(nu + 1), indexing="ij")
+    keep = a + b <= nu
+    a, b = a[keep], b[keep]
+    c = nu - a - b
+    bary = np.stack([a, b, c], axis=1) / nu  # (P, 3)
+    pts = np.einsum("pk,fkd->fpd", bary, v[f]).reshape(-1, 3)
+    # Shared edge and corner points appear on several faces: merge them by integer keys.
+    key = np.round(pts * (4 * nu)).astype(np.int64)  # exact on the barycentric lattice
+    pts = pts / np.linalg.norm(pts, axis=1, keepdims=True)
+    _, first, inverse = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    points = pts[first]
+    if not return_faces:
+        return points
+    # Local grid triangles of one face, as indices into the (P,) barycentric list.
+    index = -np.ones((nu + 1, nu + 1), dtype=np.int64)
+    index[a, b] = np.arange(a.size)
+    ia, ib = np.meshgrid(np.arange(nu), np.arange(nu), indexing="ij")
+    up = ia + ib <= nu - 1
+    t1 = np.stack([index[ia, ib], index[ia + 1, ib], index[ia, ib + 1]], -1)[up]
+    dn = ia + ib <= nu - 2
+    t2 = np.stack([index[ia + 1, ib], index[ia + 1, ib + 1], index[ia, ib + 1]], -1)[dn]
+    local = np.concatenate([t1, t2])
+    faces = (np.arange(20)[:, None, None] * a.size + local[None]).reshape(-1, 3)
+    faces = inverse.reshape(-1)[faces]
+    n = np.cross(points[faces[:, 1]] - points[faces[:, 0]], points[faces[:, 2]] - points[faces[:, 0]])
+    flip = np.einsum("ij,ij->i", n, points[faces[:, 0]]) < 0
+    faces[flip] = faces[flip][:, ::-1]
+    return points, faces
+
+
+def _rng(seed) -> np.random.Generator:
+    return np.random.default_rng(seed)
+
+
+def random_sphere(n: int, *, seed: int | None = 0) -> np.ndarray:
+    """``n`` i.i.d. uniform random points on the unit sphere in R^3, float64 ``(n, 3)``."""
+    x = _rng(seed).standard_normal((n, 3))
+    return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def random_ellipsoid(n: int, axes=(1.0, 0.8, 0.6), *, seed: int | None = 0) -> np.ndarray:
+    """``n`` random points on the ellipsoid with semi-axes ``axes`` (the sphere's uniform
+    points, stretched; not uniform on the ellipsoid), float64 ``(n, 3)``."""
+    return random_sphere(n, seed=seed) * np.asarray(axes, dtype=np.float64)
+
+
+def flat_torus(m: int) -> np.ndarray:
+    """The flat torus ``(cos u, sin u, cos v, sin v)`` in R^4 on an ``m x m`` grid of
+    ``(u, v)``; float64 ``(m**2, 4)``; area ``4 pi^2``, intrinsically flat."""
+    t = 2 * np.pi * np.arange(m) / m
+    u, v = (a.reshape(-1) for a in np.meshgrid(t, t, indexing="ij"))
+    return np.stack([np.cos(u), np.sin(u), np.cos(v), np.sin(v)], axis=1)
+
+
+def planar_grid(m: int, dim: int = 3) -> np.ndarray:
+    """An ``m x m`` regular grid on the unit square ``[0, 1]^2``, in the first two coordinates
+    of R^dim (the rest zero); float64 ``(m**2, dim)``; area 1, open (a boundary)."""
+    t = np.linspace(0.0, 1.0, m)
+    u, v = (a.reshape(-1) for a in np.meshgrid(t, t, indexing="ij"))
+    out = np.zeros((m * m, dim))
+    out[:, 0], out[:, 1] = u, v
+    return out
+
+
+def embed(points: np.ndarray, dim: int, *, seed: int | None = 0, shift: float = 1.0) -> np.ndarray:
+    """Embed a cloud isometrically in R^dim: pad with zeros, apply a random orthogonal matrix
+    and a random translation of size ``shift`` (the paper's R^10 experiments)."""
+    points = np.asarray(points, dtype=np.float64)
+    if dim < points.shape[1]:
+        raise ValueError(f"dim must be at least the cloud's dimension {points.shape[1]}, got {dim}")
+    rng = _rng(seed)
+    q, r = np.linalg.qr(rng.standard_normal((dim, dim)))
+    q = q * np.sign(np.diag(r))
+    padded = np.zeros((points.shape[0], dim))
+    padded[:, : points.shape[1]] = points
+    return padded @ q.T + shift * rng.standard_normal(dim)

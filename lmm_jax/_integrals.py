@@ -1,0 +1,127 @@
+"""Integrals on the cloud: integrate, area and volume (paper eq. 16-20)."""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from . import _validate
+from ._geometry import _geometry, ring_sum
+from ._matrices import mass_matrix
+from ._rings import Rings
+
+__all__ = ["integrate", "area", "volume"]
+
+
+def integrate(points: jax.Array, rings: Rings, f: jax.Array, g: jax.Array | None = None, *, lumped: bool = False) -> jax.Array:
+    """Integral of ``f`` (or of ``f g``) over the sampled surface (eq. 16).
+
+    ``f^T M 1`` (or ``f^T M g``) with the mass matrix of eq. 15.
+
+    Args:
+        points: ``(N, n)`` float.
+        rings: from :func:`lmm_jax.build_rings`.
+        f: ``(N,)`` or ``(N, m)`` values at the points.
+        g: optional second factor, same leading dimension as ``f``; ``(N,)`` or ``(N, m)``.
+        lumped: use the lumped (diagonal) mass matrix.
+
+    Returns:
+        A scalar, or ``(m,)`` per channel (for ``f`` and ``g`` both ``(N, m)``: per channel
+        ``sum_i f_i (M g)_i``). Differentiable in ``points``, ``f`` and ``g``.
+    """
+    points = _validate.kernel_points(points, rings)
+    f = _validate.point_field("f", f, rings.n_points, points.dtype)
+    m = mass_matrix(points, rings, lumped=lumped)
+    if g is None:
+        w = m @ jnp.ones(rings.n_points, points.dtype)
+        return jnp.tensordot(w, f, axes=(0, 0))
+    g = _validate.point_field("g", g, rings.n_points, points.dtype)
+    mg = m @ g
+    if f.ndim == mg.ndim:
+        return jnp.sum(f * mg, axis=0)
+    return jnp.tensordot(f, mg, axes=(0, 0))
+
+
+def area(points: jax.Array, rings: Rings) -> jax.Array:
+    """Area of the sampled surface, ``1^T M 1`` (eq. 17): a third of the summed ring areas.
+
+    Args:
+        points: ``(N, n)`` float, any ambient dimension.
+        rings: from :func:`lmm_jax.build_rings`.
+
+    Returns:
+        A scalar in the dtype of ``points``; differentiable in ``points``.
+    """
+    return _area(_validate.kernel_points(points, rings), rings)
+
+
+@jax.jit
+def _area(points: jax.Array, rings: Rings) -> jax.Array:
+    geo = _geometry(points, rings)
+    return jnp.sum(ring_sum(geo.area, geo)) / 3.0
+
+
+def pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
+    """Unit PCA normals (eq. 1) in R^3, oriented like the ring triangles; ``(N, 3)``.
+
+    Differentiable where the two smallest covariance eigenvalues are distinct.
+    """
+    nb = points[rings.knn]
+    centred = nb - jnp.mean(nb, axis=1, keepdims=True)
+    cov = jnp.einsum("nki,nkj->nij", centred, centred)
+    _, vecs = jnp.linalg.eigh(cov)
+    normal = vecs[:, :, 0]
+    geo = _geometry(points, rings)
+    e = jax.lax.stop_gradient(geo.edges)
+    ring_normal = ring_sum(jnp.cross(e[:, :, 0], e[:, :, 1]), geo)
+    sign = jnp.where(jnp.sum(normal * ring_normal, axis=-1) < 0, -1.0, 1.0)
+    return normal * sign[:, None]
+
+
+def volume(points: jax.Array, rings: Rings, *, method: str = "tetra") -> jax.Array:
+    """Volume enclosed by a closed surface in R^3 (eq. 19-20, or signed tetrahedra).
+
+    Args:
+        points: ``(N, 3)`` float.
+        rings: from :func:`lmm_jax.build_rings`; every ring must be closed.
+        method: ``"tetra"`` (default): each ring triangle, oriented outward, spans a signed
+            tetrahedron with the centroid of the points; each is counted once per ring and
+            weighted 1/3, like the area. ``"pca"``: the paper's eq. 20,
+            ``1/3 sum_a (x^a)^T M nu^a`` with the outward PCA normals ``nu``. Both are taken
+            about the centroid, which leaves the exact value unchanged and keeps rounding
+            independent of where the cloud sits. The default was chosen by measurement: on
+            the geodesic spheres of Table 1 it is 1.2-1.7x more accurate than eq. 20, and
+            on real shapes several times more (see ``benchmarks/``).
+
+    Returns:
+        A scalar, positive for the outward orientation ``build_rings`` gives; differentiable
+        in ``points``.
+
+    Raises:
+        ValueError: the cloud is not in R^3, or some rings are open (not a closed surface), or
+            an unknown method.
+    """
+    if method not in ("tetra", "pca"):
+        raise ValueError(f"method must be 'tetra' or 'pca', got {method!r}")
+    if rings.dim != 3:
+        raise ValueError(f"volume needs a closed surface in R^3, but points live in R^{rings.dim}")
+    if rings.n_boundary:
+        raise ValueError(
+            f"volume needs a closed surface, but {rings.n_boundary} rings are open (boundary "
+            "points, see rings.boundary); a surface with boundary encloses no volume"
+        )
+    return _volume(_validate.kernel_points(points, rings), rings, method)
+
+
+@functools.partial(jax.jit, static_argnames="method")
+def _volume(points: jax.Array, rings: Rings, method: str) -> jax.Array:
+    x = points - jnp.mean(points, axis=0)
+    if method == "pca":
+        m = mass_matrix(points, rings)
+        return jnp.sum(x * (m @ pca_normals(points, rings))) / 3.0
+    geo = _geometry(points, rings)
+    p = x[rings.triangles]
+    det = jnp.sum(p[:, :, 0] * jnp.cross(p[:, :, 1], p[:, :, 2]), axis=-1)
+    return jnp.sum(ring_sum(det, geo)) / 18.0

@@ -1,0 +1,509 @@
+"""Local connectivity: K nearest neighbours, PCA frames and first rings (paper section 2.1).
+
+This is the host step, run once per cloud with NumPy and SciPy and no Python loop over points.
+Its result, :class:`Rings`, is a registered pytree of fixed-width padded integer arrays, so the
+JAX kernels that consume it compile once per cloud size and ``jax.vmap`` over points.
+
+How a first ring is found. In the tangent plane with the centre at the origin, a neighbour q is
+a Delaunay neighbour of the centre iff some circle through the origin and q has no neighbour
+inside. Inversion ``y -> y / |y|^2`` maps circles through the origin to lines, with the inside of
+the circle mapped beyond the line, so the Delaunay neighbours are exactly the vertices of the
+convex hull of the inverted neighbours together with the origin. The hull is found for all
+points at once: sort each neighbourhood by angle and repeatedly drop, in parallel, every vertex
+that lies inside the triangle spanned by the origin and its two surviving angular neighbours
+(such a vertex is inside the hull, so dropping several at once is safe). Consecutive surviving
+neighbours span the ring triangles; an angular gap of at least pi means the ring is open.
+
+Ties. Cocircular neighbours (regular grids) make the Delaunay choice ambiguous and, decided by
+rounding, make neighbouring rings disagree, which leaves holes and double cover. A tie within a
+relative tolerance is decided by a symbolic perturbation shared by the whole cloud: the point of
+highest global index among the four is lowered on the lifting paraboloid, so every ring that
+contains the quadrilateral picks the diagonal through that point.
+
+Adaptive K. A ring computed from the K nearest neighbours is certain when the circumdisk of each
+of its triangles lies inside the disk that reaches the first neighbour left out: a circle through
+the origin lies in that disk when its diameter is at most the radius. With ``k=None`` every point
+starts at 12 neighbours and only the points whose rings are open or not yet certain are redone
+with twice as many, up to ``k_max``. Points that stay open are the boundary.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import sys
+
+import jax
+import numpy as np
+import scipy.sparse as sp
+from scipy.sparse import csgraph
+from scipy.spatial import cKDTree
+
+from . import _validate
+
+__all__ = [
+    "Rings",
+    "build_rings",
+    "REPAIR_TIE",
+    "REPAIR_UNCERTIFIED",
+    "REPAIR_ORIENTATION",
+    "REPAIR_ON_NORMAL",
+]
+
+# Bits of ``Rings.repairs``.
+REPAIR_TIE = 1  # a cocircular tie in the ring was decided by the global rule
+REPAIR_UNCERTIFIED = 2  # not certified at the largest K: a farther point could change the ring
+REPAIR_ORIENTATION = 4  # the tangent frame disagrees with a neighbour's (non-orientable or noisy)
+REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out of the ring
+
+_K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
+_K_MAX = 96
+_TIE_TOL = 1e-9  # relative tolerance of the incircle test that counts as a tie
+_GAP_TOL = 1e-9  # an angular gap within this of pi is open (origin on the hull edge)
+
+
+@dataclasses.dataclass(frozen=True)
+class Rings:
+    """First rings of a point cloud: fixed-width padded connectivity (a JAX pytree).
+
+    ``N`` points in ``R^n``; ``T`` is the largest ring (triangles per point) and ``J`` the
+    largest neighbour row. All index arrays are int32 and hold global point indices; padded
+    slots hold the row's own index and are masked off.
+
+    Attributes:
+        triangles: ``(N, T, 3)`` ring triangles ``(i, j, k)`` of point ``i``, counter-clockwise
+            in the oriented tangent frame, consistently across the cloud (outward on a closed
+            surface in R^3). Padding is ``(i, i, i)``.
+        triangle_mask: ``(N, T)`` bool, true for real triangles.
+        triangle_slots: ``(N, T, 2)`` the slots of ``j`` and ``k`` in ``neighbors[i]``.
+        neighbors: ``(N, J)`` the union pattern: ``j`` with ``j`` in ring(i) or ``i`` in
+            ring(j), sorted, padded with ``i``.
+        neighbor_mask: ``(N, J)`` bool, true for real entries.
+        twin: ``(N, J)`` flat index ``j * J + s`` of the entry ``(j, i)``; padding points to
+            itself. ``x.reshape(-1)[twin]`` is the transposed pattern.
+        in_ring: ``(N, J)`` bool, true where ``j`` is in the ring of ``i`` (not only the
+            reverse).
+        boundary: ``(N,)`` bool, true where the ring is open (a boundary point).
+        repairs: ``(N,)`` uint8 bitmask of what construction had to decide or repair:
+            ``REPAIR_TIE``, ``REPAIR_UNCERTIFIED``, ``REPAIR_ORIENTATION``, ``REPAIR_ON_NORMAL``.
+        k: ``(N,)`` int32 neighbours used per point.
+        knn: ``(N, k_pca)`` the PCA neighbourhood of each point (for PCA normals).
+        n_points, dim: the cloud's shape ``(N, n)``; static under ``jit``.
+        n_boundary: number of open rings; static.
+    """
+
+    triangles: jax.Array
+    triangle_mask: jax.Array
+    triangle_slots: jax.Array
+    neighbors: jax.Array
+    neighbor_mask: jax.Array
+    twin: jax.Array
+    in_ring: jax.Array
+    boundary: jax.Array
+    repairs: jax.Array
+    k: jax.Array
+    knn: jax.Array
+    n_points: int = dataclasses.field(metadata=dict(static=True))
+    dim: int = dataclasses.field(metadata=dict(static=True))
+    n_boundary: int = dataclasses.field(metadata=dict(static=True))
+
+    @property
+    def closed(self) -> bool:
+        """True when no ring is open (the sampled surface has no boundary)."""
+        return self.n_boundary == 0
+
+    def stats(self) -> dict:
+        """Ring statistics on the host: sizes, K used, boundary, repairs and symmetry."""
+        tri_count = np.asarray(self.triangle_mask).sum(axis=1)
+        k = np.asarray(self.k)
+        repairs = np.asarray(self.repairs)
+        in_ring = np.asarray(self.in_ring)
+        mask = np.asarray(self.neighbor_mask)
+        twin_in_ring = in_ring.reshape(-1)[np.asarray(self.twin)].reshape(in_ring.shape)
+        one_sided = mask & (in_ring != twin_in_ring)
+        return {
+            "points": self.n_points,
+            "dim": self.dim,
+            "k_min": int(k.min()),
+            "k_mean": float(k.mean()),
+            "k_max": int(k.max()),
+            "triangles_mean": float(tri_count.mean()),
+            "triangles_max": int(tri_count.max()),
+            "boundary": int(self.n_boundary),
+            "ties": int(np.count_nonzero(repairs & REPAIR_TIE)),
+            "uncertified": int(np.count_nonzero(repairs & REPAIR_UNCERTIFIED)),
+            "orientation_conflicts": int(np.count_nonzero(repairs & REPAIR_ORIENTATION)),
+            "on_normal": int(np.count_nonzero(repairs & REPAIR_ON_NORMAL)),
+            "one_sided_edges": float(one_sided.sum() / max(mask.sum(), 1)),
+        }
+
+
+jax.tree_util.register_dataclass(Rings)
+
+
+# --------------------------------------------------------------------------------------------
+# Frames
+
+
+def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
+    """Local PCA (eq. 1): ``(N, n, 2)`` orthonormal tangent bases, largest eigenvalues first."""
+    n_pts, dim = points.shape
+    if dim == 2:  # a planar domain: its own tangent plane
+        return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy()
+    nb = points[knn]  # (N, kp+1, n), the point itself included
+    centred = nb - nb.mean(axis=1, keepdims=True)
+    cov = np.einsum("nki,nkj->nij", centred, centred)
+    evals, evecs = np.linalg.eigh(cov)  # ascending
+    ratio = evals[:, -2] / np.maximum(evals[:, -1], np.finfo(float).tiny)
+    flat = ratio < 1e-10
+    if flat.any():
+        raise ValueError(
+            f"degenerate neighbourhoods: the {knn.shape[1] - 1} nearest neighbours of "
+            f"{np.count_nonzero(flat)} points (first: {_validate._first_bad(flat)}) are "
+            "collinear, so no tangent plane exists there; sample those regions more densely, "
+            "remove the points, or pass a larger k_pca"
+        )
+    return evecs[:, :, [-1, -2]].copy()
+
+
+def _orient_frames(frames: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Flip frames so neighbouring tangent planes agree in orientation (any ambient dimension).
+
+    The relative orientation of two frames is the sign of ``det(E_i^T E_j)``. It is propagated
+    along a minimum spanning tree of the neighbour graph weighted by ``1 - |det|`` (Hoppe et al.
+    1992), with the path products taken by pointer jumping instead of a sequential traversal.
+    Returns the frames and a bool mask of points that still disagree with a neighbour.
+    """
+    n_pts = frames.shape[0]
+    if frames.shape[1] == 2:  # planar: every frame is the identity already
+        return frames, np.zeros(n_pts, bool)
+    m = min(knn.shape[1] - 1, 8)
+    rows = np.repeat(np.arange(n_pts), m)
+    cols = knn[:, 1 : m + 1].reshape(-1)
+
+    def rel(a, b):
+        g = np.einsum("eki,ekj->eij", frames[a], frames[b])
+        return g[:, 0, 0] * g[:, 1, 1] - g[:, 0, 1] * g[:, 1, 0]
+
+    det = rel(rows, cols)
+    graph = sp.coo_matrix((1.001 - np.abs(det), (rows, cols)), shape=(n_pts, n_pts)).tocsr()
+    tree = csgraph.minimum_spanning_tree(graph.maximum(graph.T))
+    tree = (tree + tree.T).tocoo()
+    n_comp, labels = csgraph.connected_components(tree, directed=False)
+    _, roots = np.unique(labels, return_index=True)
+    # A super-root joined to one point per component makes the forest a single tree.
+    r = np.concatenate([tree.row, np.full(n_comp, n_pts)])
+    c = np.concatenate([tree.col, roots])
+    full = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(n_pts + 1, n_pts + 1)).tocsr()
+    _, pred = csgraph.breadth_first_order(full, n_pts, directed=False, return_predecessors=True)
+    pred[n_pts] = n_pts
+    sign = np.ones(n_pts + 1)
+    inner = pred[:n_pts] != n_pts
+    idx = np.flatnonzero(inner)
+    sign[idx] = np.sign(rel(idx, pred[idx]))
+    sign[sign == 0] = 1.0
+    while (pred != n_pts).any():  # pointer jumping: sign becomes the product up to the root
+        sign = sign * sign[pred]
+        pred = pred[pred]
+    frames = frames.copy()
+    frames[:, :, 1] *= sign[:n_pts, None]
+    conflict = np.zeros(n_pts, bool)
+    bad = rel(rows, cols) < -0.5
+    conflict[rows[bad]] = True
+    conflict[cols[bad]] = True
+    return frames, conflict
+
+
+# --------------------------------------------------------------------------------------------
+# First rings
+
+
+def _cyclic_neighbours(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For each slot, the previous and the next alive slot in cyclic order."""
+    width = alive.shape[1]
+    ar = np.arange(width)
+    last_le = np.maximum.accumulate(np.where(alive, ar, -1), axis=1)
+    wrap_prev = last_le[:, -1:]
+    prev = np.concatenate([wrap_prev, last_le[:, :-1]], axis=1)
+    prev = np.where(prev < 0, wrap_prev, prev)
+    first_ge = np.minimum.accumulate(np.where(alive, ar, width)[:, ::-1], axis=1)[:, ::-1]
+    wrap_next = first_ge[:, :1]
+    nxt = np.concatenate([first_ge[:, 1:], wrap_next], axis=1)
+    nxt = np.where(nxt >= width, wrap_next, nxt)
+    return prev, nxt
+
+
+def _local_rings(points, frames, centres, nbr, r_out):
+    """First rings of ``centres`` from their candidate neighbours ``nbr`` ``(M, K)``.
+
+    Returns ring vertices ``(M, K)`` (counter-clockwise, the open gap last, padded with -1),
+    their count, and per-row flags: open, tie, certified, dropped on-normal neighbour.
+    """
+    m_rows, width = nbr.shape
+    rows = np.arange(m_rows)[:, None]
+    diff = points[nbr] - points[centres, None, :]
+    y = np.einsum("mkd,mdt->mkt", diff, frames[centres])  # eq. 2 in the frame's coordinates
+    r2 = np.einsum("mkt,mkt->mk", y, y)
+    d2 = np.einsum("mkd,mkd->mk", diff, diff)
+    on_normal = r2 <= 1e-16 * d2
+    # Departure from eq. 2: keep the projected direction but give it the length in R^n, as in
+    # geodesic polar coordinates. Orthogonal projection shortens far neighbours, which biases
+    # every centre towards its own diagonal of a nearly cocircular quadrilateral and makes
+    # neighbouring rings overlap on curved, coarsely sampled surfaces (+1.2% area on spot).
+    y = y * np.sqrt(d2 / np.where(on_normal, 1.0, r2))[..., None]
+    r2 = d2
+    theta = np.arctan2(y[..., 1], y[..., 0])
+    theta[theta == -np.pi] = np.pi
+    order = np.argsort(theta, axis=1)
+    theta = theta[rows, order]
+    nbr = nbr[rows, order]
+    z = (y / np.maximum(r2, np.finfo(float).tiny)[..., None])[rows, order]
+    alive = ~on_normal[rows, order]
+    # Of neighbours on one ray from the centre only the nearest can be a Delaunay neighbour:
+    # the others invert onto the segment between the origin and its image.
+    new_ray = np.ones((m_rows, width), bool)
+    new_ray[:, 1:] = np.diff(theta, axis=1) > _GAP_TOL
+    if not new_ray.all():
+        dist2 = np.where(alive, r2[rows, order], np.inf).reshape(-1)
+        starts = np.flatnonzero(new_ray.reshape(-1))
+        ray = np.cumsum(new_ray.reshape(-1)) - 1
+        alive &= (dist2 <= np.minimum.reduceat(dist2, starts)[ray]).reshape(m_rows, width)
+    tie = np.zeros(m_rows, bool)
+    active = np.arange(m_rows)
+    while active.size:
+        a = alive[active]
+        prev, nxt = _cyclic_neighbours(a)
+        sub = active[:, None]
+        ar = np.arange(width)
+        distinct = a & (prev != ar) & (nxt != ar) & (prev != nxt)
+        gap = np.mod(theta[sub, nxt] - theta[sub, prev], 2 * np.pi)
+        za, zb, zc = z[sub, prev], z[active], z[sub, nxt]
+        u, v = zb - za, zc - zb
+        turn = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
+        turn = turn / np.maximum(np.hypot(*np.moveaxis(u, -1, 0)) * np.hypot(*np.moveaxis(v, -1, 0)), 1e-300)
+        candidate = distinct & (gap < np.pi - _GAP_TOL)
+        is_tie = np.abs(turn) <= _TIE_TOL
+        # The global rule: keep b iff the highest index among centre, a, b, c is the centre or b.
+        g = nbr[active]
+        lower_ac = np.maximum(g[np.arange(active.size)[:, None], prev], g[np.arange(active.size)[:, None], nxt])
+        keep_tie = np.maximum(g, centres[active, None]) > lower_ac
+        remove = candidate & ((turn < -_TIE_TOL) | (is_tie & ~keep_tie))
+        tie[active] |= (candidate & is_tie).any(axis=1)
+        changed = remove.any(axis=1)
+        alive[active] = a & ~remove
+        active = active[changed]
+
+    count = alive.sum(axis=1)
+    # Compact the ring to the front, keeping angular order.
+    pos = np.argsort(~alive, axis=1, kind="stable")
+    verts = nbr[rows, pos]
+    theta = theta[rows, pos]
+    yk = np.take_along_axis(y[rows, order], pos[..., None], axis=1)
+    ar = np.arange(width)
+    valid = ar[None, :] < count[:, None]
+    nxt = np.where(ar + 1 < count[:, None], ar + 1, 0)
+    gap = np.mod(theta[rows, nxt] - theta, 2 * np.pi)
+    gap = np.where(valid, gap, 0.0)
+    gap = np.where(count[:, None] == 1, 2 * np.pi, gap)
+    is_open = (gap >= np.pi - _GAP_TOL).any(axis=1) | (count < 3)
+    # Rotate open rings so the open gap is between the last and the first vertex.
+    start = np.where(is_open, np.argmax(gap, axis=1) + 1, 0)
+    shift = np.where(valid, (ar + start[:, None]) % np.maximum(count, 1)[:, None], ar)
+    verts = np.where(valid, verts[rows, shift], -1)
+    yk = yk[rows, shift]
+    # Certification: every triangle's circumdiameter at most the distance left out.
+    a, c = yk, yk[rows, np.where(ar + 1 < count[:, None], ar + 1, 0)]
+    tri_valid = valid & ((ar + 1 < count[:, None]) | ~is_open[:, None])
+    d = 2.0 * (a[..., 0] * c[..., 1] - a[..., 1] * c[..., 0])
+    aa = np.einsum("mkt,mkt->mk", a, a)
+    cc = np.einsum("mkt,mkt->mk", c, c)
+    ux = c[..., 1] * aa - a[..., 1] * cc
+    uy = a[..., 0] * cc - c[..., 0] * aa
+    safe = np.where(tri_valid & (d != 0), d, 1.0)
+    diameter = np.where(tri_valid, 2.0 * np.hypot(ux, uy) / np.abs(safe), 0.0)
+    certified = ~is_open & (diameter.max(axis=1) <= r_out)
+    return verts, count, is_open, tie, certified, on_normal.any(axis=1)
+
+
+# --------------------------------------------------------------------------------------------
+# Assembly
+
+
+def _triangles_from_rings(verts, count, is_open):
+    """Ring vertex lists ``(N, R)`` to triangles ``(N, T, 3)`` and their mask."""
+    n_pts, width = verts.shape
+    ar = np.arange(width)
+    n_tri = np.where(is_open, np.maximum(count - 1, 0), count)
+    mask = ar[None, :] < n_tri[:, None]
+    nxt = np.where(ar + 1 < count[:, None], ar + 1, 0)
+    centre = np.arange(n_pts)[:, None]
+    j = np.where(mask, verts, centre)
+    k = np.where(mask, verts[np.arange(n_pts)[:, None], nxt], centre)
+    t = max(int(n_tri.max()), 1)
+    tris = np.stack([np.broadcast_to(centre, j.shape), j, k], axis=-1)[:, :t]
+    return tris, mask[:, :t]
+
+
+def _outward(points, tris, mask, boundary, labels):
+    """Flip closed components in R^3 whose ring triangles enclose negative volume."""
+    if points.shape[1] != 3:
+        return tris
+    comp_closed = np.bincount(labels, weights=boundary, minlength=labels.max() + 1) == 0
+    centre = np.stack([np.bincount(labels, weights=points[:, d]) for d in range(3)], 1)
+    centre /= np.bincount(labels)[:, None]
+    p = points[tris] - centre[labels][:, None, None, :]
+    det = np.einsum("ntd,ntd->nt", p[:, :, 0], np.cross(p[:, :, 1], p[:, :, 2]))
+    vol = np.bincount(labels, weights=np.where(mask, det, 0.0).sum(axis=1))
+    flip = (comp_closed & (vol < 0))[labels]
+    tris = tris.copy()
+    tris[flip] = tris[flip][:, :, [0, 2, 1]]
+    return tris
+
+
+def _pattern(tris, mask, n_pts):
+    """The union neighbour pattern, twins, ring membership and triangle slots."""
+    i = tris[:, :, 0][mask].astype(np.int64)
+    j = tris[:, :, 1][mask].astype(np.int64)
+    k = tris[:, :, 2][mask].astype(np.int64)
+    ring_keys = np.unique(np.concatenate([i * n_pts + j, i * n_pts + k]))
+    ri, rj = np.divmod(ring_keys, n_pts)
+    keys = np.unique(np.concatenate([ring_keys, rj * n_pts + ri]))
+    row, col = np.divmod(keys, n_pts)
+    counts = np.bincount(row, minlength=n_pts)
+    starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    slot = np.arange(keys.size) - starts[row]
+    width = max(int(counts.max()), 1)
+    neighbors = np.tile(np.arange(n_pts)[:, None], (1, width))
+    neighbors[row, slot] = col
+    nmask = np.zeros((n_pts, width), bool)
+    nmask[row, slot] = True
+    twin = np.arange(n_pts * width).reshape(n_pts, width)
+    t = np.searchsorted(keys, col * n_pts + row)
+    twin[row, slot] = col * width + slot[t]
+    in_ring = np.zeros((n_pts, width), bool)
+    r = np.searchsorted(keys, ring_keys)
+    in_ring[row[r], slot[r]] = True
+
+    def slot_of(a, b):
+        return slot[np.searchsorted(keys, a.astype(np.int64) * n_pts + b)]
+
+    slots = np.zeros(tris.shape[:2] + (2,), np.int64)
+    slots[mask, 0] = slot_of(i, j)
+    slots[mask, 1] = slot_of(i, k)
+    return neighbors, nmask, twin, in_ring, slots
+
+
+def build_rings(points, k: int | None = None, *, k_pca: int | None = None, k_max: int | None = None, verbose: bool = False) -> Rings:
+    """Build the first rings of a point cloud (paper section 2.1, eq. 1-2).
+
+    Args:
+        points: ``(N, n)`` real array, ``n >= 2``, ``N >= 4``: a 2-manifold sampled in R^n. Host
+            data (NumPy or a concrete JAX array); not differentiable, and not traceable.
+        k: neighbours per point. ``None`` (default) adapts per point: start at 12 and double
+            where the ring is open or not certain, up to ``k_max``. An integer uses exactly that
+            many neighbours everywhere (the paper's fixed K), in ``[3, N - 1]``.
+        k_pca: neighbours of the PCA tangent estimate (eq. 1); default ``min(12, N - 1)``, or
+            ``k`` when ``k`` is given.
+        k_max: cap of the adaptive K; default ``min(96, N - 1)``.
+        verbose: print the progress of the adaptive rounds to stderr.
+
+    Returns:
+        :class:`Rings`, consistently oriented (outward for closed surfaces in R^3).
+
+    Raises:
+        TypeError: non-real or non-numeric points, non-integer ``k``.
+        ValueError: wrong shape, too few points, NaN/inf, ``k`` out of range, duplicate
+            points, all points identical or collinear, degenerate neighbourhoods.
+    """
+    pts = _validate.host_points(points)
+    n_pts, dim = pts.shape
+    if k is None:
+        k_max = min(_K_MAX, n_pts - 1) if k_max is None else _validate.integer("k_max", k_max, 3, n_pts - 1)
+        k0 = min(_K_START, k_max)
+    else:
+        k0 = k_max = _validate.integer("k", k, 3, n_pts - 1)
+    kp = min(_K_START, n_pts - 1) if k is None else k0
+    kp = _validate.integer("k_pca", kp if k_pca is None else k_pca, 2, n_pts - 1)
+
+    centred = pts - pts.mean(axis=0)
+    spread = np.linalg.eigvalsh(centred.T @ centred)[::-1]
+    if spread[0] == 0.0:
+        raise ValueError("points are all identical: a surface needs distinct points")
+    if spread[1] <= 1e-20 * spread[0]:
+        raise ValueError("points are collinear: they sample a curve, not a 2-manifold")
+
+    tree = cKDTree(pts)
+    n_query = min(max(k0, kp) + 2, n_pts)
+    dist, idx = tree.query(pts, k=n_query, workers=-1)
+    scale = np.sqrt(spread[0] / n_pts)
+    dup = dist[:, 1] <= 1e-12 * scale
+    if dup.any():
+        raise ValueError(
+            f"points has duplicate (coincident) points: {np.count_nonzero(dup)} points have a "
+            f"twin at distance 0 (first: {_validate._first_bad(dup)}); remove them first, e.g. "
+            "points = np.unique(points, axis=0)"
+        )
+    frames = _pca_frames(pts, idx[:, : kp + 1])
+    frames, conflict = _orient_frames(frames, idx[:, : kp + 1])
+
+    verts = np.full((n_pts, k0), -1, np.int64)
+    count = np.zeros(n_pts, np.int64)
+    is_open = np.zeros(n_pts, bool)
+    tie = np.zeros(n_pts, bool)
+    certified = np.zeros(n_pts, bool)
+    on_normal = np.zeros(n_pts, bool)
+    k_used = np.full(n_pts, k0, np.int64)
+    todo = np.arange(n_pts)
+    kk = k0
+    nb, r_out = idx[:, 1 : k0 + 1], (dist[:, k0 + 1] if k0 + 1 < n_query else np.full(n_pts, np.inf))
+    while True:
+        out = _local_rings(pts, frames, todo, nb, r_out)
+        if out[0].shape[1] > verts.shape[1]:
+            verts = np.pad(verts, ((0, 0), (0, out[0].shape[1] - verts.shape[1])), constant_values=-1)
+        verts[todo] = -1
+        verts[todo, : out[0].shape[1]] = out[0]
+        count[todo], is_open[todo], tie[todo], certified[todo], on_normal[todo] = out[1:]
+        k_used[todo] = kk
+        redo = todo[~certified[todo]]
+        if verbose:
+            print(f"build_rings: K={kk}: {redo.size} of {todo.size} rings not certain", file=sys.stderr)
+        if kk >= k_max or redo.size == 0:
+            break
+        kk = min(2 * kk, k_max)
+        todo = redo
+        q = min(kk + 2, n_pts)
+        d2, i2 = tree.query(pts[todo], k=q, workers=-1)
+        nb, r_out = i2[:, 1 : kk + 1], (d2[:, kk + 1] if kk + 1 < q else np.full(todo.size, np.inf))
+
+    width = max(int(count.max()), 1)
+    tris, mask = _triangles_from_rings(verts[:, :width], count, is_open)
+    graph = sp.coo_matrix(
+        (np.ones(int(mask.sum()) * 2), (np.repeat(tris[:, :, 0][mask], 2), tris[:, :, 1:][mask].reshape(-1))),
+        shape=(n_pts, n_pts),
+    )
+    _, labels = csgraph.connected_components(graph, directed=False)
+    tris = _outward(pts, tris, mask, is_open, labels)
+    neighbors, nmask, twin, in_ring, slots = _pattern(tris, mask, n_pts)
+
+    repairs = (
+        tie * REPAIR_TIE
+        + (~certified & ~is_open) * REPAIR_UNCERTIFIED
+        + conflict * REPAIR_ORIENTATION
+        + on_normal * REPAIR_ON_NORMAL
+    ).astype(np.uint8)
+    as32 = lambda a: jax.numpy.asarray(a, dtype=np.int32)  # noqa: E731
+    return Rings(
+        triangles=as32(tris),
+        triangle_mask=jax.numpy.asarray(mask),
+        triangle_slots=as32(slots),
+        neighbors=as32(neighbors),
+        neighbor_mask=jax.numpy.asarray(nmask),
+        twin=as32(twin),
+        in_ring=jax.numpy.asarray(in_ring),
+        boundary=jax.numpy.asarray(is_open),
+        repairs=jax.numpy.asarray(repairs),
+        k=as32(k_used),
+        knn=as32(idx[:, : kp + 1]),
+        n_points=n_pts,
+        dim=dim,
+        n_boundary=int(is_open.sum()),
+    )

@@ -1,0 +1,112 @@
+"""Input checks shared by the host construction and the JAX kernels.
+
+Every check raises ``TypeError`` (wrong kind of object or dtype) or ``ValueError`` (wrong shape
+or value) with a message that names the argument and says how to fix it.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+def _first_bad(mask: np.ndarray, limit: int = 5) -> str:
+    bad = np.flatnonzero(mask)
+    shown = ", ".join(str(int(b)) for b in bad[:limit])
+    return shown + (", ..." if bad.size > limit else "")
+
+
+def check_dtype(name: str, dtype: np.dtype, *, allow_int: bool) -> None:
+    """Reject complex, boolean and non-numeric dtypes (and integers unless ``allow_int``)."""
+    dtype = np.dtype(dtype)
+    if np.issubdtype(dtype, np.complexfloating):
+        raise TypeError(f"{name} must be real, got complex dtype {dtype}; pass the real part")
+    if dtype == np.bool_ or not np.issubdtype(dtype, np.number):
+        raise TypeError(f"{name} must be a real floating array, got dtype {dtype}")
+    if not allow_int and not np.issubdtype(dtype, np.floating):
+        raise TypeError(
+            f"{name} must be floating (float32 or float64) to be differentiated, got {dtype}; "
+            f"cast it, e.g. {name}.astype(np.float64)"
+        )
+
+
+def host_points(points) -> np.ndarray:
+    """Validate a point cloud given to the host construction; returns float64 ``(N, n)``."""
+    if isinstance(points, jax.core.Tracer):
+        raise TypeError(
+            "build_rings runs on the host and cannot be traced: call it outside jax.jit / "
+            "jax.grad and pass the resulting Rings into the traced function"
+        )
+    try:
+        arr = np.asarray(points)
+    except Exception as err:  # pragma: no cover - exotic inputs
+        raise TypeError(f"points must be an array of shape (N, n), got {type(points)}") from err
+    check_dtype("points", arr.dtype, allow_int=True)
+    if arr.ndim != 2:
+        raise ValueError(f"points must have shape (N, n) (N points in R^n), got shape {arr.shape}")
+    n_pts, dim = arr.shape
+    if dim < 2:
+        raise ValueError(
+            f"points must live in R^n with n >= 2 (a 2-manifold needs two tangent directions), "
+            f"got n = {dim}"
+        )
+    if n_pts < 4:
+        raise ValueError(f"points must hold at least 4 points to form a triangle ring, got {n_pts}")
+    arr = arr.astype(np.float64, copy=False)
+    finite = np.isfinite(arr).all(axis=1)
+    if not finite.all():
+        raise ValueError(
+            f"points contains NaN or infinite coordinates in {np.count_nonzero(~finite)} rows "
+            f"(first: {_first_bad(~finite)}); remove or repair those rows"
+        )
+    return arr
+
+
+def integer(name: str, value, low: int, high: int) -> int:
+    """An integer argument in ``[low, high]``."""
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
+    value = int(value)
+    if not low <= value <= high:
+        raise ValueError(f"{name} must be in [{low}, {high}] for this cloud, got {value}")
+    return value
+
+
+def kernel_points(points, rings):
+    """Validate ``points`` against ``rings`` in a JAX kernel; returns a floating JAX array.
+
+    Shape and dtype are checked always (they are static under ``jit``); finiteness only when
+    the values are concrete, since a traced value cannot be inspected.
+    """
+    if not hasattr(points, "shape") or not hasattr(points, "dtype"):
+        points = np.asarray(points)
+    check_dtype("points", points.dtype, allow_int=False)
+    expected = (rings.n_points, rings.dim)
+    if tuple(points.shape) != expected:
+        raise ValueError(
+            f"points has shape {tuple(points.shape)} but rings were built for a cloud of shape "
+            f"{expected}; rebuild them with lmm_jax.build_rings(points)"
+        )
+    points = jnp.asarray(points)
+    if not isinstance(points, jax.core.Tracer) and not bool(jnp.isfinite(points).all()):
+        bad = ~np.isfinite(np.asarray(points)).all(axis=1)
+        raise ValueError(
+            f"points contains NaN or infinite coordinates (rows {_first_bad(bad)}); "
+            "the operators need finite coordinates"
+        )
+    return points
+
+
+def point_field(name: str, values, n_points: int, dtype):
+    """A per-point field ``(N, ...)``, promoted to the points' floating dtype."""
+    if not hasattr(values, "shape") or not hasattr(values, "dtype"):
+        values = np.asarray(values)
+    check_dtype(name, values.dtype, allow_int=True)
+    if values.ndim == 0 or values.shape[0] != n_points:
+        raise ValueError(
+            f"{name} must have one value per point, shape ({n_points}, ...), got {values.shape}"
+        )
+    return jnp.asarray(values, dtype=jnp.result_type(dtype, jnp.float32))

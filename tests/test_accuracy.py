@@ -1,0 +1,174 @@
+"""Accuracy against known answers: the paper's Table 1, flat torus, random spheres, planes."""
+
+import numpy as np
+import pytest
+
+import lmm_jax as lmm
+
+SPHERE_AREA, SPHERE_VOLUME = 4 * np.pi, 4 * np.pi / 3
+
+# Paper, Table 1, uniform sphere rows: nu, area, volume error of eq. 20.
+TABLE1_SPHERE = [
+    (10, 12.5278, 0.00675),
+    (14, 12.5466, 0.00345),
+    (20, 12.5567, 0.00169),
+    (28, 12.5614, 0.00086),
+    (40, 12.5640, 0.00042),
+]
+# Paper, Table 1, flat torus rows: m, area, area error (printed to 0.001%).
+TABLE1_TORUS = [
+    (32, 39.3517, 0.00321),
+    (45, 39.4143, 0.00162),
+    (64, 39.4467, 0.00080),
+    (90, 39.4624, 0.00041),
+    (127, 39.4704, 0.00020),
+]
+
+
+@pytest.mark.parametrize("nu, paper_area, paper_volume_error", TABLE1_SPHERE)
+def test_table1_uniform_sphere(nu, paper_area, paper_volume_error):
+    points = lmm.icosphere(nu)
+    assert points.shape == (10 * nu**2 + 2, 3)
+    rings = lmm.build_rings(points)
+    assert rings.closed
+    assert round(float(lmm.area(points, rings)), 4) == paper_area
+    for method in ("tetra", "pca"):
+        err = abs(float(lmm.volume(points, rings, method=method)) / SPHERE_VOLUME - 1)
+        # eq. 20 (pca) reproduces the paper to within rounding of its K; tetra beats it.
+        assert err <= paper_volume_error * (1.01 if method == "pca" else 0.85), method
+
+
+@pytest.mark.parametrize("m, paper_area, paper_error", TABLE1_TORUS)
+def test_table1_flat_torus_r4(m, paper_area, paper_error):
+    points = lmm.flat_torus(m)
+    rings = lmm.build_rings(points)
+    stats = rings.stats()
+    assert stats["boundary"] == 0 and stats["one_sided_edges"] == 0.0
+    area = float(lmm.area(points, rings))
+    assert round(area, 4) == paper_area
+    assert abs(area / (4 * np.pi**2) - 1) <= paper_error + 5e-6  # the printed digits' rounding
+    # The cocircular grid is tiled once: the area is the polyhedral area of the grid mesh.
+    exact_mesh = m**2 * (2 * np.sin(np.pi / m)) ** 2
+    assert area == pytest.approx(exact_mesh, rel=1e-12)
+
+
+def test_random_sphere_area_16k():
+    points = lmm.random_sphere(16000, seed=5)
+    rings = lmm.build_rings(points)
+    assert abs(float(lmm.area(points, rings)) / SPHERE_AREA - 1) <= 0.005
+    assert abs(float(lmm.volume(points, rings)) / SPHERE_VOLUME - 1) <= 0.005
+
+
+def test_adaptive_k_closes_rings_fixed_k_does_not():
+    points = lmm.random_sphere(4000, seed=2)
+    adaptive = lmm.build_rings(points)
+    fixed = lmm.build_rings(points, k=12)
+    assert adaptive.closed and adaptive.stats()["uncertified"] == 0
+    assert fixed.stats()["uncertified"] > 0
+    err_adaptive = abs(float(lmm.area(points, adaptive)) / SPHERE_AREA - 1)
+    err_fixed = abs(float(lmm.area(points, fixed)) / SPHERE_AREA - 1)
+    assert err_adaptive < 0.003 < 0.05 < err_fixed
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_planar_grid_area(dim):
+    points = lmm.planar_grid(30, dim=dim)
+    rings = lmm.build_rings(points)
+    assert rings.n_boundary == 4 * 29
+    assert np.asarray(rings.boundary).sum() == 116
+    # Cocircular cells are decided once for the whole cloud: the rings tile the square exactly.
+    assert float(lmm.area(points, rings)) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_sphere_in_r10_equals_r3(ico10):
+    points, rings = ico10
+    high = lmm.embed(points, 10, seed=3)
+    rings10 = lmm.build_rings(high)
+    assert float(lmm.area(high, rings10)) == pytest.approx(float(lmm.area(points, rings)), rel=1e-9)
+
+
+def test_integrate_polynomials_on_sphere(ico10):
+    points, rings = ico10
+    z = points[:, 2]
+    assert float(lmm.integrate(points, rings, z)) == pytest.approx(0.0, abs=1e-12)
+    exact = 4 * np.pi / 3  # integral of z^2 over the unit sphere
+    for lumped in (False, True):
+        value = float(lmm.integrate(points, rings, z, z, lumped=lumped))
+        assert abs(value / exact - 1) < 0.01
+    both = lmm.integrate(points, rings, np.stack([z, z**2], 1))
+    assert both.shape == (2,)
+
+
+def test_mass_matrix_properties(ico10):
+    points, rings = ico10
+    m = lmm.mass_matrix(points, rings)
+    dense = np.asarray(m.todense())
+    np.testing.assert_allclose(dense, dense.T, atol=1e-15)
+    assert np.all(np.linalg.eigvalsh(dense) > 0)
+    area = float(lmm.area(points, rings))
+    assert dense.sum() == pytest.approx(area, rel=1e-13)
+    lumped = lmm.mass_matrix(points, rings, lumped=True)
+    assert lumped.offdiag is None
+    np.testing.assert_allclose(np.asarray(lumped.diagonal), dense.sum(axis=1), rtol=1e-13)
+    x = np.random.default_rng(0).standard_normal(points.shape[0])
+    np.testing.assert_allclose(np.asarray(m @ x), dense @ x, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(m.to_scipy() @ x, dense @ x, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(np.asarray(m.to_bcoo() @ x), dense @ x, rtol=1e-12, atol=1e-15)
+    assert m.to_scipy("coo").format == "coo"
+
+
+def test_operators_exact_on_linear_fields(plane):
+    points, rings = plane
+    f = 2.0 * points[:, 0] - 3.0 * points[:, 1] + 0.5
+    grad = np.asarray(lmm.gradient(points, rings, f))
+    np.testing.assert_allclose(grad, np.broadcast_to([2.0, -3.0, 0.0], grad.shape), atol=1e-11)
+    field = np.stack([points[:, 0], 2.0 * points[:, 1], np.zeros(len(points))], 1)
+    np.testing.assert_allclose(np.asarray(lmm.divergence(points, rings, field)), 3.0, atol=1e-11)
+    interior = ~np.asarray(rings.boundary)
+    lap = np.asarray(lmm.laplacian(points, rings, f))
+    np.testing.assert_allclose(lap[interior], 0.0, atol=1e-9)
+    # x^2 + y^2 has Laplacian 4; the regular grid reproduces it exactly in the interior.
+    q = points[:, 0] ** 2 + points[:, 1] ** 2
+    np.testing.assert_allclose(np.asarray(lmm.laplacian(points, rings, q))[interior], 4.0, rtol=1e-8)
+    multi = np.asarray(lmm.gradient(points, rings, np.stack([f, 2 * f], 1)))
+    np.testing.assert_allclose(multi[:, 1], 2 * grad, atol=1e-10)
+
+
+def test_operators_on_sphere_harmonics():
+    points = lmm.icosphere(20)
+    rings = lmm.build_rings(points)
+    z = points[:, 2]
+    # Tangential gradient of z: e_z - z p.
+    exact_grad = np.array([0.0, 0.0, 1.0]) - z[:, None] * points
+    grad = np.asarray(lmm.gradient(points, rings, z))
+    assert np.abs(grad - exact_grad).max() < 0.02
+    # Delta Y_1 = -2 Y_1 and Delta Y_2 = -6 Y_2: small in the mean square and in the weak form.
+    # (Pointwise, the cotangent formula is off by ~10% at the 12 five-valent grid points: a
+    # known property of the cotangent Laplacian on irregular vertices, not of the rings.)
+    for f, ev in ((z, 2.0), (3 * z**2 - 1, 6.0)):
+        lap = np.asarray(lmm.laplacian(points, rings, f))
+        rms = np.sqrt(np.mean((lap + ev * f) ** 2) / np.mean((ev * f) ** 2))
+        assert rms < 0.01
+        weak = float(lmm.integrate(points, rings, f, lap, lumped=True))
+        assert weak == pytest.approx(-ev * float(lmm.integrate(points, rings, f, f)), rel=0.01)
+    raw = np.asarray(lmm.laplacian(points, rings, z, normalized=False))
+    mass = np.asarray(lmm.mass_matrix(points, rings, lumped=True).diagonal)
+    np.testing.assert_allclose(raw / mass, np.asarray(lmm.laplacian(points, rings, z)), rtol=1e-12)
+    # div of the tangential gradient is the Laplacian (to discretisation error).
+    div = np.asarray(lmm.divergence(points, rings, exact_grad))
+    assert np.sqrt(np.mean((div + 2 * z) ** 2)) < 0.01
+
+
+def test_triangle_geometry(ico10):
+    points, rings = ico10
+    geo = lmm.triangle_geometry(points, rings)
+    valid = np.asarray(geo.valid)
+    assert valid.sum() == np.asarray(rings.triangle_mask).sum()
+    angles = np.arctan2(1.0, np.asarray(geo.cot))[valid]  # cot -> angle in (0, pi)
+    np.testing.assert_allclose(angles.sum(axis=-1), np.pi, atol=1e-12)
+    # Hat gradients of a triangle sum to zero and reproduce the edges: grad e_j . e1 = 1.
+    hat = np.asarray(geo.hat_gradients)[valid]
+    np.testing.assert_allclose(hat.sum(axis=1), 0.0, atol=1e-10)
+    e = np.asarray(geo.edges)[valid]
+    np.testing.assert_allclose(np.einsum("td,td->t", hat[:, 1], e[:, 0]), 1.0, atol=1e-10)
+    np.testing.assert_allclose(np.einsum("td,td->t", hat[:, 1], e[:, 1]), 0.0, atol=1e-10)

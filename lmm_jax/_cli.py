@@ -24,11 +24,20 @@ def _demo(args: argparse.Namespace) -> int:
     print(f"points        {points.shape[0]} in R^{points.shape[1]}")
     print(f"area          {area:.6f}   exact {exact_a:.6f}   error {abs(area / exact_a - 1):.3%}")
     print(f"volume        {vol:.6f}   exact {exact_v:.6f}   error {abs(vol / exact_v - 1):.3%}")
-    print(f"volume (PCA)  {vol_pca:.6f}   (eq. 20)               error {abs(vol_pca / exact_v - 1):.3%}")
-    print("rings         " + ", ".join(f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in rings.stats().items()))
+    print(
+        f"volume (PCA)  {vol_pca:.6f}   (eq. 20)               error {abs(vol_pca / exact_v - 1):.3%}"
+    )
+    print(
+        "rings         "
+        + ", ".join(
+            f"{k}={v:.4g}" if isinstance(v, float) else f"{k}={v}" for k, v in rings.stats().items()
+        )
+    )
     grad = np.asarray(jax.grad(lmm.area)(jax.numpy.asarray(points), rings))
     radial = np.einsum("ij,ij->i", grad, points)
-    print(f"d area/d p    mean radial component {radial.mean():.6f} (exact 8 pi / N = {8 * np.pi / len(points):.6f})")
+    print(
+        f"d area/d p    mean radial component {radial.mean():.6f} (exact 8 pi / N = {8 * np.pi / len(points):.6f})"
+    )
     return 0
 
 
@@ -38,7 +47,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="run the built-in example and print area, volume, rings")
-    demo.add_argument("--nu", type=int, default=10, help="geodesic sphere subdivision (10 nu^2 + 2 points)")
+    demo.add_argument(
+        "--nu", type=int, default=10, help="geodesic sphere subdivision (10 nu^2 + 2 points)"
+    )
     demo.set_defaults(run=_demo)
     args = parser.parse_args(argv)
     try:

@@ -73,7 +73,9 @@ def icosphere(nu: int, *, return_faces: bool = False):
     local = np.concatenate([t1, t2])
     faces = (np.arange(20)[:, None, None] * a.size + local[None]).reshape(-1, 3)
     faces = inverse.reshape(-1)[faces]
-    n = np.cross(points[faces[:, 1]] - points[faces[:, 0]], points[faces[:, 2]] - points[faces[:, 0]])
+    n = np.cross(
+        points[faces[:, 1]] - points[faces[:, 0]], points[faces[:, 2]] - points[faces[:, 0]]
+    )
     flip = np.einsum("ij,ij->i", n, points[faces[:, 0]]) < 0
     faces[flip] = faces[flip][:, ::-1]
     return points, faces

@@ -15,7 +15,14 @@ from ._rings import Rings
 __all__ = ["integrate", "area", "volume"]
 
 
-def integrate(points: jax.Array, rings: Rings, f: jax.Array, g: jax.Array | None = None, *, lumped: bool = False) -> jax.Array:
+def integrate(
+    points: jax.Array,
+    rings: Rings,
+    f: jax.Array,
+    g: jax.Array | None = None,
+    *,
+    lumped: bool = False,
+) -> jax.Array:
     """Integral of ``f`` (or of ``f g``) over the sampled surface (eq. 16).
 
     ``f^T M 1`` (or ``f^T M g``) with the mass matrix of eq. 15.

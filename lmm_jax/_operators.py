@@ -88,7 +88,9 @@ def divergence(points: jax.Array, rings: Rings, vector_field: jax.Array) -> jax.
     return out.reshape((rings.n_points,) + shape)
 
 
-def laplacian(points: jax.Array, rings: Rings, f: jax.Array, *, normalized: bool = True) -> jax.Array:
+def laplacian(
+    points: jax.Array, rings: Rings, f: jax.Array, *, normalized: bool = True
+) -> jax.Array:
     """Laplace-Beltrami operator with the cotangent weights of the ring (eq. 11).
 
     ``sum_j w_ij (f_j - f_i)`` with ``w_ij = (cot a_ij + cot b_ij) / 2`` over the edges of the

@@ -279,12 +279,16 @@ def _local_rings(points, frames, centres, nbr, r_out):
         za, zb, zc = z[sub, prev], z[active], z[sub, nxt]
         u, v = zb - za, zc - zb
         turn = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-        turn = turn / np.maximum(np.hypot(*np.moveaxis(u, -1, 0)) * np.hypot(*np.moveaxis(v, -1, 0)), 1e-300)
+        turn = turn / np.maximum(
+            np.hypot(*np.moveaxis(u, -1, 0)) * np.hypot(*np.moveaxis(v, -1, 0)), 1e-300
+        )
         candidate = distinct & (gap < np.pi - _GAP_TOL)
         is_tie = np.abs(turn) <= _TIE_TOL
         # The global rule: keep b iff the highest index among centre, a, b, c is the centre or b.
         g = nbr[active]
-        lower_ac = np.maximum(g[np.arange(active.size)[:, None], prev], g[np.arange(active.size)[:, None], nxt])
+        lower_ac = np.maximum(
+            g[np.arange(active.size)[:, None], prev], g[np.arange(active.size)[:, None], nxt]
+        )
         keep_tie = np.maximum(g, centres[active, None]) > lower_ac
         remove = candidate & ((turn < -_TIE_TOL) | (is_tie & ~keep_tie))
         tie[active] |= (candidate & is_tie).any(axis=1)
@@ -392,7 +396,14 @@ def _pattern(tris, mask, n_pts):
     return neighbors, nmask, twin, in_ring, slots
 
 
-def build_rings(points, k: int | None = None, *, k_pca: int | None = None, k_max: int | None = None, verbose: bool = False) -> Rings:
+def build_rings(
+    points,
+    k: int | None = None,
+    *,
+    k_pca: int | None = None,
+    k_max: int | None = None,
+    verbose: bool = False,
+) -> Rings:
     """Build the first rings of a point cloud (paper section 2.1, eq. 1-2).
 
     Args:
@@ -417,7 +428,11 @@ def build_rings(points, k: int | None = None, *, k_pca: int | None = None, k_max
     pts = _validate.host_points(points)
     n_pts, dim = pts.shape
     if k is None:
-        k_max = min(_K_MAX, n_pts - 1) if k_max is None else _validate.integer("k_max", k_max, 3, n_pts - 1)
+        k_max = (
+            min(_K_MAX, n_pts - 1)
+            if k_max is None
+            else _validate.integer("k_max", k_max, 3, n_pts - 1)
+        )
         k0 = min(_K_START, k_max)
     else:
         k0 = k_max = _validate.integer("k", k, 3, n_pts - 1)
@@ -454,18 +469,26 @@ def build_rings(points, k: int | None = None, *, k_pca: int | None = None, k_max
     k_used = np.full(n_pts, k0, np.int64)
     todo = np.arange(n_pts)
     kk = k0
-    nb, r_out = idx[:, 1 : k0 + 1], (dist[:, k0 + 1] if k0 + 1 < n_query else np.full(n_pts, np.inf))
+    nb, r_out = (
+        idx[:, 1 : k0 + 1],
+        (dist[:, k0 + 1] if k0 + 1 < n_query else np.full(n_pts, np.inf)),
+    )
     while True:
         out = _local_rings(pts, frames, todo, nb, r_out)
         if out[0].shape[1] > verts.shape[1]:
-            verts = np.pad(verts, ((0, 0), (0, out[0].shape[1] - verts.shape[1])), constant_values=-1)
+            verts = np.pad(
+                verts, ((0, 0), (0, out[0].shape[1] - verts.shape[1])), constant_values=-1
+            )
         verts[todo] = -1
         verts[todo, : out[0].shape[1]] = out[0]
         count[todo], is_open[todo], tie[todo], certified[todo], on_normal[todo] = out[1:]
         k_used[todo] = kk
         redo = todo[~certified[todo]]
         if verbose:
-            print(f"build_rings: K={kk}: {redo.size} of {todo.size} rings not certain", file=sys.stderr)
+            print(
+                f"build_rings: K={kk}: {redo.size} of {todo.size} rings not certain",
+                file=sys.stderr,
+            )
         if kk >= k_max or redo.size == 0:
             break
         kk = min(2 * kk, k_max)
@@ -477,7 +500,10 @@ def build_rings(points, k: int | None = None, *, k_pca: int | None = None, k_max
     width = max(int(count.max()), 1)
     tris, mask = _triangles_from_rings(verts[:, :width], count, is_open)
     graph = sp.coo_matrix(
-        (np.ones(int(mask.sum()) * 2), (np.repeat(tris[:, :, 0][mask], 2), tris[:, :, 1:][mask].reshape(-1))),
+        (
+            np.ones(int(mask.sum()) * 2),
+            (np.repeat(tris[:, :, 0][mask], 2), tris[:, :, 1:][mask].reshape(-1)),
+        ),
         shape=(n_pts, n_pts),
     )
     _, labels = csgraph.connected_components(graph, directed=False)

@@ -129,7 +129,9 @@ def test_operators_exact_on_linear_fields(plane):
     np.testing.assert_allclose(lap[interior], 0.0, atol=1e-9)
     # x^2 + y^2 has Laplacian 4; the regular grid reproduces it exactly in the interior.
     q = points[:, 0] ** 2 + points[:, 1] ** 2
-    np.testing.assert_allclose(np.asarray(lmm.laplacian(points, rings, q))[interior], 4.0, rtol=1e-8)
+    np.testing.assert_allclose(
+        np.asarray(lmm.laplacian(points, rings, q))[interior], 4.0, rtol=1e-8
+    )
     multi = np.asarray(lmm.gradient(points, rings, np.stack([f, 2 * f], 1)))
     np.testing.assert_allclose(multi[:, 1], 2 * grad, atol=1e-10)
 

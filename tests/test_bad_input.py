@@ -1,0 +1,148 @@
+"""Bad input gets a clear TypeError or ValueError naming the problem."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lmm_jax as lmm
+
+
+@pytest.fixture(scope="module")
+def cloud():
+    return lmm.random_sphere(300, seed=9)
+
+
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_points(cloud, bad):
+    points = cloud.copy()
+    points[17, 1] = bad
+    with pytest.raises(ValueError, match="NaN or infinite.*17"):
+        lmm.build_rings(points)
+
+
+def test_non_finite_points_in_kernels(cloud):
+    rings = lmm.build_rings(cloud)
+    points = cloud.copy()
+    points[3, 0] = np.nan
+    for fun in (lmm.area, lmm.volume, lmm.mass_matrix):
+        with pytest.raises(ValueError, match="NaN or infinite"):
+            fun(points, rings)
+
+
+@pytest.mark.parametrize(
+    "points, match",
+    [
+        (np.zeros(10), "shape \\(N, n\\)"),
+        (np.zeros((4, 5, 3)), "shape \\(N, n\\)"),
+        (np.zeros((10, 1)), "n >= 2"),
+        (np.random.default_rng(0).standard_normal((3, 3)), "at least 4 points"),
+        (np.ones((20, 3)), "identical"),
+        (np.outer(np.arange(20.0), [1.0, 2.0, 3.0]), "collinear"),
+    ],
+)
+def test_bad_shapes_and_values(points, match):
+    with pytest.raises(ValueError, match=match):
+        lmm.build_rings(points)
+
+
+@pytest.mark.parametrize(
+    "points",
+    [
+        np.ones((10, 3), dtype=complex),
+        np.ones((10, 3), dtype=bool),
+        np.array([["a", "b", "c"]] * 10),
+    ],
+)
+def test_bad_dtypes(points):
+    with pytest.raises(TypeError, match="points"):
+        lmm.build_rings(points)
+
+
+def test_integer_points_are_accepted_by_the_host_step():
+    points = lmm.planar_grid(8) * 7
+    rings = lmm.build_rings(np.round(points).astype(int))
+    with pytest.raises(TypeError, match="floating"):
+        lmm.area(np.round(points).astype(np.int32), rings)
+
+
+@pytest.mark.parametrize(
+    "k, error",
+    [
+        (2, ValueError),
+        (300, ValueError),
+        (0, ValueError),
+        (-5, ValueError),
+        (12.0, TypeError),
+        ("12", TypeError),
+        (True, TypeError),
+    ],
+)
+def test_k_out_of_range_or_not_integer(cloud, k, error):
+    with pytest.raises(error, match="k must"):
+        lmm.build_rings(cloud, k=k)
+
+
+def test_k_max_and_k_pca_checked(cloud):
+    with pytest.raises(ValueError, match="k_max"):
+        lmm.build_rings(cloud, k_max=1000)
+    with pytest.raises(ValueError, match="k_pca"):
+        lmm.build_rings(cloud, k_pca=1)
+
+
+def test_duplicate_points_rejected(cloud):
+    points = np.concatenate([cloud, cloud[[5, 40]]])
+    with pytest.raises(ValueError, match="duplicate.*np.unique"):
+        lmm.build_rings(points)
+
+
+def test_rings_used_with_a_different_cloud(cloud):
+    rings = lmm.build_rings(cloud)
+    other = lmm.random_sphere(301, seed=9)
+    for fun in (lmm.area, lmm.mass_matrix, lmm.triangle_geometry):
+        with pytest.raises(ValueError, match="rings were built for a cloud of shape"):
+            fun(other, rings)
+    with pytest.raises(ValueError, match="rings were built"):
+        lmm.area(np.concatenate([cloud, np.zeros((300, 1))], axis=1), rings)
+
+
+def test_field_shapes_checked(cloud):
+    rings = lmm.build_rings(cloud)
+    with pytest.raises(ValueError, match="f must have one value per point"):
+        lmm.integrate(cloud, rings, np.ones(299))
+    with pytest.raises(ValueError, match="f must have one value per point"):
+        lmm.gradient(cloud, rings, 1.0)
+    with pytest.raises(ValueError, match="vector_field must have shape"):
+        lmm.divergence(cloud, rings, np.ones((300, 2)))
+    with pytest.raises(TypeError, match="g must be real"):
+        lmm.integrate(cloud, rings, np.ones(300), np.ones(300, complex))
+
+
+def test_volume_needs_closed_surface_in_r3():
+    points = lmm.planar_grid(10)
+    rings = lmm.build_rings(points)
+    with pytest.raises(ValueError, match="rings are open"):
+        lmm.volume(points, rings)
+    sphere = lmm.icosphere(4)
+    with pytest.raises(ValueError, match="method"):
+        lmm.volume(sphere, lmm.build_rings(sphere), method="voronoi")
+
+
+def test_degenerate_neighbourhoods():
+    """A surface plus a straight line of points: the line has no tangent plane."""
+    plane = lmm.planar_grid(12)
+    line = np.zeros((40, 3))
+    line[:, 2] = 5.0 + np.arange(40) * 0.01
+    with pytest.raises(ValueError, match="degenerate neighbourhoods.*collinear"):
+        lmm.build_rings(np.concatenate([plane, line]))
+
+
+def test_build_rings_cannot_be_traced(cloud):
+    with pytest.raises(TypeError, match="cannot be traced"):
+        jax.jit(lmm.build_rings)(jnp.asarray(cloud))
+
+
+def test_inside_jit_shape_errors_still_raise(cloud):
+    rings = lmm.build_rings(cloud)
+    with pytest.raises(ValueError, match="rings were built"):
+        jax.jit(lmm.area)(jnp.zeros((5, 3)), rings)

@@ -1,0 +1,110 @@
+"""Gradients with respect to the points: JAX derivatives against central differences."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lmm_jax as lmm
+
+
+def _check_directional(fun, points, rng, rel=1e-6, h=1e-6):
+    """jvp of ``fun`` at ``points`` along a random direction against a central difference."""
+    direction = rng.standard_normal(points.shape)
+    direction /= np.linalg.norm(direction)
+    x = jnp.asarray(points)
+    _, tangent = jax.jvp(fun, (x,), (jnp.asarray(direction),))
+    fd = (fun(x + h * direction) - fun(x - h * direction)) / (2 * h)
+    err = np.linalg.norm(np.asarray(tangent) - np.asarray(fd)) / np.linalg.norm(np.asarray(fd))
+    assert err <= rel, err
+    return tangent
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["area", "volume_tetra", "volume_pca", "integrate", "integrate_fg", "laplacian", "gradient"],
+)
+def test_jvp_matches_central_differences(ellipsoid, rng, name):
+    points, rings = ellipsoid
+    f = np.sin(3 * points[:, 0]) + points[:, 1] * points[:, 2]
+    funs = {
+        "area": lambda p: lmm.area(p, rings),
+        "volume_tetra": lambda p: lmm.volume(p, rings),
+        "volume_pca": lambda p: lmm.volume(p, rings, method="pca"),
+        "integrate": lambda p: lmm.integrate(p, rings, f),
+        "integrate_fg": lambda p: lmm.integrate(p, rings, f, f),
+        "laplacian": lambda p: lmm.laplacian(p, rings, f),
+        "gradient": lambda p: lmm.gradient(p, rings, f),
+    }
+    _check_directional(funs[name], points, rng)
+
+
+def test_grad_agrees_with_jvp_and_is_jittable(ellipsoid, rng):
+    points, rings = ellipsoid
+    x = jnp.asarray(points)
+    g = jax.jit(jax.grad(lmm.area))(x, rings)
+    v = jnp.asarray(rng.standard_normal(points.shape))
+    _, t = jax.jvp(lambda p: lmm.area(p, rings), (x,), (v,))
+    assert float(jnp.sum(g * v)) == pytest.approx(float(t), rel=1e-12)
+    # The area gradient of a closed surface is (twice) the mean-curvature normal: it points
+    # outward, and translating the cloud does not change the area (the gradients sum to 0).
+    assert np.abs(np.asarray(g).sum(axis=0)).max() < 1e-12
+    assert np.all(np.einsum("ij,ij->i", np.asarray(g), points) > 0)
+
+
+def test_grad_with_respect_to_field(ellipsoid):
+    points, rings = ellipsoid
+    f = jnp.asarray(points[:, 0])
+    g = jax.grad(lambda f: lmm.integrate(points, rings, f))(f)
+    m = lmm.mass_matrix(points, rings)
+    np.testing.assert_allclose(np.asarray(g), np.asarray(m @ jnp.ones_like(f)), rtol=1e-13)
+
+
+def test_vmap_over_point_batches(ellipsoid):
+    points, rings = ellipsoid
+    scales = jnp.array([0.5, 1.0, 2.0])
+    batch = scales[:, None, None] * jnp.asarray(points)[None]
+    areas = jax.vmap(lmm.area, in_axes=(0, None))(batch, rings)
+    np.testing.assert_allclose(
+        np.asarray(areas), float(lmm.area(points, rings)) * scales**2, rtol=1e-12
+    )
+    vols = jax.vmap(lambda p: lmm.volume(p, rings))(batch)
+    np.testing.assert_allclose(
+        np.asarray(vols), float(lmm.volume(points, rings)) * scales**3, rtol=1e-12
+    )
+    grads = jax.vmap(jax.grad(lmm.area), in_axes=(0, None))(batch, rings)
+    assert grads.shape == batch.shape and bool(jnp.isfinite(grads).all())
+
+
+def test_degenerate_geometry_gives_zeros_and_finite_gradients(ellipsoid):
+    """Collapse a ring triangle to a segment and a point onto its neighbour: exact zeros in the
+    collapsed triangles, finite gradients everywhere (the double where)."""
+    points, rings = ellipsoid
+    tri = np.asarray(rings.triangles[0, 0])
+    moved = points.copy()
+    moved[tri[2]] = 0.5 * (moved[tri[0]] + moved[tri[1]])  # collinear triangle
+    moved[tri[1]] = moved[tri[0]]  # coincident vertices
+    x = jnp.asarray(moved)
+    geo = lmm.triangle_geometry(x, rings)
+    assert float(geo.area[0, 0]) == 0.0 and not bool(geo.valid[0, 0])
+    for fun in (
+        lambda p: lmm.area(p, rings),
+        lambda p: lmm.volume(p, rings),
+        lambda p: jnp.sum(lmm.laplacian(p, rings, p[:, 0])),
+        lambda p: jnp.sum(lmm.gradient(p, rings, p[:, 1]) ** 2),
+        lambda p: lmm.mass_matrix(p, rings).sum(),
+    ):
+        value, grad = jax.value_and_grad(fun)(x)
+        assert bool(jnp.isfinite(value)) and bool(jnp.isfinite(grad).all())
+
+
+def test_padding_slots_have_zero_gradient(ellipsoid):
+    points, rings = ellipsoid
+    geo_grad = jax.grad(lambda p: jnp.sum(lmm.triangle_geometry(p, rings).area))(
+        jnp.asarray(points)
+    )
+    assert bool(jnp.isfinite(geo_grad).all())
+    mask = np.asarray(rings.triangle_mask)
+    assert (~mask).any(), "the fixture should have padded ring slots"
+    area = np.asarray(lmm.triangle_geometry(points, rings).area)
+    assert np.all(area[~mask] == 0.0)

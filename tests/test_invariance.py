@@ -1,0 +1,96 @@
+"""Invariance: translation, rotation, scale, point order, ambient dimension."""
+
+import numpy as np
+import pytest
+
+import lmm_jax as lmm
+
+
+def _area_volume(points, **kw):
+    rings = lmm.build_rings(points, **kw)
+    return float(lmm.area(points, rings)), float(lmm.volume(points, rings))
+
+
+@pytest.fixture(scope="module")
+def reference():
+    points = lmm.random_ellipsoid(1500, axes=(1.0, 0.7, 0.5), seed=4)
+    return points, _area_volume(points)
+
+
+def _rotation(rng, dim=3):
+    q, r = np.linalg.qr(rng.standard_normal((dim, dim)))
+    return q * np.sign(np.diag(r))
+
+
+@pytest.mark.parametrize("shift", [0.3, 1e3])
+def test_translation(reference, rng, shift):
+    points, (area, volume) = reference
+    moved = points + shift * rng.standard_normal(3)
+    a, v = _area_volume(moved)
+    assert a == pytest.approx(area, rel=1e-6)
+    assert v == pytest.approx(volume, rel=1e-6)
+
+
+def test_rotation(reference, rng):
+    points, (area, volume) = reference
+    a, v = _area_volume(points @ _rotation(rng).T)
+    assert a == pytest.approx(area, rel=1e-6)
+    assert v == pytest.approx(volume, rel=1e-6)
+
+
+@pytest.mark.parametrize("c", [1e-3, 2.5, 1e4])
+def test_scaling(reference, c):
+    points, (area, volume) = reference
+    a, v = _area_volume(c * points)
+    assert a == pytest.approx(c**2 * area, rel=1e-6)
+    assert v == pytest.approx(c**3 * volume, rel=1e-6)
+
+
+def test_point_order(reference, rng):
+    points, (area, volume) = reference
+    perm = rng.permutation(len(points))
+    rings = lmm.build_rings(points[perm])
+    assert float(lmm.area(points[perm], rings)) == pytest.approx(area, rel=1e-6)
+    assert float(lmm.volume(points[perm], rings)) == pytest.approx(volume, rel=1e-6)
+    # Pointwise results follow the permutation.
+    base = lmm.build_rings(points)
+    lap = np.asarray(lmm.laplacian(points, base, points[:, 0]))
+    lap_p = np.asarray(lmm.laplacian(points[perm], rings, points[perm, 0]))
+    np.testing.assert_allclose(lap_p, lap[perm], rtol=1e-9, atol=1e-9)
+
+
+def test_point_order_on_cocircular_grid(rng):
+    """Ties are decided by index, so the triangulation may change, but not the area."""
+    points = lmm.flat_torus(32)
+    perm = rng.permutation(len(points))
+    a0 = float(lmm.area(points, lmm.build_rings(points)))
+    a1 = float(lmm.area(points[perm], lmm.build_rings(points[perm])))
+    assert a1 == pytest.approx(a0, rel=1e-12)
+
+
+@pytest.mark.parametrize("dim", [4, 7])
+def test_ambient_dimension(reference, dim):
+    points, (area, _) = reference
+    high = lmm.embed(points, dim, seed=dim)
+    rings = lmm.build_rings(high)
+    assert float(lmm.area(high, rings)) == pytest.approx(area, rel=1e-6)
+    low_rings = lmm.build_rings(points)
+    f = points[:, 0] * points[:, 1]
+    np.testing.assert_allclose(
+        np.asarray(lmm.laplacian(high, rings, f)),
+        np.asarray(lmm.laplacian(points, low_rings, f)),
+        rtol=1e-6,
+        atol=1e-6,
+    )
+    with pytest.raises(ValueError, match="R\\^3"):
+        lmm.volume(high, rings)
+
+
+def test_float32(reference):
+    points, (area, volume) = reference
+    p32 = points.astype(np.float32)
+    rings = lmm.build_rings(p32)
+    a = lmm.area(p32, rings)
+    assert a.dtype == np.float32
+    assert float(a) == pytest.approx(area, rel=1e-5)
+    assert float(lmm.volume(p32, rings)) == pytest.approx(volume, rel=1e-5)

@@ -1,0 +1,122 @@
+"""Structure of the Rings: pattern, twins, orientation, boundary, tiling, pytree."""
+
+from collections import Counter
+
+import jax
+import numpy as np
+import pytest
+
+import lmm_jax as lmm
+
+
+def _ring_lists(rings):
+    tris = np.asarray(rings.triangles)
+    mask = np.asarray(rings.triangle_mask)
+    return tris, mask
+
+
+@pytest.mark.parametrize("name", ["ico10", "ellipsoid", "plane"])
+def test_pattern_twins_and_slots(request, name):
+    points, rings = request.getfixturevalue(name)
+    nbr = np.asarray(rings.neighbors)
+    nmask = np.asarray(rings.neighbor_mask)
+    twin = np.asarray(rings.twin)
+    n, width = nbr.shape
+    rows = np.broadcast_to(np.arange(n)[:, None], nbr.shape)
+    # twin is an involution mapping (i, j) to (j, i); padding maps to itself.
+    flat = twin.reshape(-1)
+    assert np.all(flat[flat] == np.arange(n * width))
+    tr, ts = np.divmod(twin[nmask], width)
+    assert np.all(tr == nbr[nmask]) and np.all(nbr[tr, ts] == rows[nmask])
+    assert np.all(nbr[~nmask] == rows[~nmask])
+    # Triangle slots point at the triangle's own vertices; ring membership matches.
+    tris, mask = _ring_lists(rings)
+    slots = np.asarray(rings.triangle_slots)
+    i = np.broadcast_to(np.arange(n)[:, None], mask.shape)
+    assert np.all(tris[:, :, 0] == i)
+    for c in (0, 1):
+        assert np.all(nbr[i[mask], slots[:, :, c][mask]] == tris[:, :, c + 1][mask])
+    in_ring = np.asarray(rings.in_ring)
+    assert np.all(in_ring[i[mask], slots[:, :, 0][mask]])
+    assert in_ring[nmask].sum() == len(
+        np.unique(np.concatenate([tris[:, :, 0][mask] * n + tris[:, :, c][mask] for c in (1, 2)]))
+    )
+
+
+def test_closed_rings_are_cycles_and_consistently_oriented(ico10):
+    points, rings = ico10
+    tris, mask = _ring_lists(rings)
+    # Each closed ring is a cycle: the k of one triangle is the j of the next.
+    for t in range(tris.shape[1]):
+        nxt = (t + 1) % tris.shape[1]
+        both = mask[:, t] & mask[:, nxt]
+        assert np.all(tris[both, t, 2] == tris[both, nxt, 1])
+    # On the uniform sphere the rings are one global mesh: each directed edge appears in
+    # exactly one triangle (consistent orientation), and each triangle in three rings.
+    counts = Counter(tuple(np.roll(t, -int(np.argmin(t)))) for t in tris[mask])
+    assert set(counts.values()) == {3}
+    directed = Counter((a, b) for a, b, c in counts for a, b in ((a, b), (b, c), (c, a)))
+    assert set(directed.values()) == {1}
+    # Outward: every triangle's normal points away from the centre.
+    p = points[tris[mask]]
+    normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    assert np.all(np.einsum("ij,ij->i", normal, p.mean(axis=1)) > 0)
+
+
+def test_orientation_of_a_flipped_cloud_is_outward(ico10, rng):
+    points, _ = ico10
+    mirrored = points * np.array([1.0, 1.0, -1.0])  # reverses handedness
+    rings = lmm.build_rings(mirrored[rng.permutation(len(points))])
+    assert float(lmm.volume(mirrored, lmm.build_rings(mirrored))) > 0
+    assert rings.closed
+
+
+def test_boundary_flags_on_plane(plane):
+    points, rings = plane
+    on_edge = (np.isclose(points[:, :2], 0.0) | np.isclose(points[:, :2], 1.0)).any(axis=1)
+    np.testing.assert_array_equal(np.asarray(rings.boundary), on_edge)
+    assert rings.n_boundary == on_edge.sum() and not rings.closed
+
+
+def test_cocircular_ties_are_decided_globally():
+    points = lmm.flat_torus(20)
+    rings = lmm.build_rings(points)
+    stats = rings.stats()
+    assert stats["ties"] == len(points) and stats["one_sided_edges"] == 0.0
+    assert np.all(np.asarray(rings.repairs) & lmm.REPAIR_TIE)
+
+
+def test_adaptive_k_grows_only_where_needed():
+    points = lmm.random_sphere(3000, seed=8)
+    rings = lmm.build_rings(points)
+    k = np.asarray(rings.k)
+    assert k.min() == 12 and 12 < k.mean() < 24
+    assert rings.stats()["uncertified"] == 0
+    fixed = lmm.build_rings(points, k=20)
+    assert np.all(np.asarray(fixed.k) == 20)
+
+
+def test_two_components_each_outward():
+    a = lmm.icosphere(6)
+    points = np.concatenate([a, 0.5 * a + np.array([5.0, 0, 0])])
+    rings = lmm.build_rings(points)
+    assert rings.closed
+    expected = (1 + 0.125) * float(lmm.volume(a, lmm.build_rings(a)))
+    assert float(lmm.volume(points, rings)) == pytest.approx(expected, rel=1e-9)
+
+
+def test_rings_is_a_pytree(ico10):
+    points, rings = ico10
+    leaves, treedef = jax.tree_util.tree_flatten(rings)
+    assert all(hasattr(leaf, "shape") for leaf in leaves)
+    again = jax.tree_util.tree_unflatten(treedef, leaves)
+    assert again.n_points == rings.n_points and again.dim == 3
+    assert float(jax.jit(lmm.area)(points, again)) == pytest.approx(float(lmm.area(points, rings)))
+
+
+def test_cli_demo(capsys):
+    from lmm_jax._cli import main
+
+    assert main(["demo", "--nu", "6"]) == 0
+    out = capsys.readouterr().out
+    assert "area" in out and "volume" in out and "rings" in out

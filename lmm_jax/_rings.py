@@ -181,8 +181,9 @@ def _orient_frames(frames: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.
     cols = knn[:, 1 : m + 1].reshape(-1)
 
     def rel(a, b):
-        g = np.einsum("eki,ekj->eij", frames[a], frames[b])
-        return g[:, 0, 0] * g[:, 1, 1] - g[:, 0, 1] * g[:, 1, 0]
+        fa, fb = frames[a], frames[b]
+        g = [[np.einsum("ed,ed->e", fa[:, :, s], fb[:, :, t]) for t in (0, 1)] for s in (0, 1)]
+        return g[0][0] * g[1][1] - g[0][1] * g[1][0]
 
     det = rel(rows, cols)
     graph = sp.coo_matrix((1.001 - np.abs(det), (rows, cols)), shape=(n_pts, n_pts)).tocsr()
@@ -207,7 +208,7 @@ def _orient_frames(frames: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.
     frames = frames.copy()
     frames[:, :, 1] *= sign[:n_pts, None]
     conflict = np.zeros(n_pts, bool)
-    bad = rel(rows, cols) < -0.5
+    bad = det * sign[rows] * sign[cols] < -0.5
     conflict[rows[bad]] = True
     conflict[cols[bad]] = True
     return frames, conflict
@@ -218,114 +219,124 @@ def _orient_frames(frames: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.
 
 
 def _cyclic_neighbours(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each slot, the previous and the next alive slot in cyclic order."""
-    width = alive.shape[1]
-    ar = np.arange(width)
-    last_le = np.maximum.accumulate(np.where(alive, ar, -1), axis=1)
-    wrap_prev = last_le[:, -1:]
-    prev = np.concatenate([wrap_prev, last_le[:, :-1]], axis=1)
-    prev = np.where(prev < 0, wrap_prev, prev)
-    first_ge = np.minimum.accumulate(np.where(alive, ar, width)[:, ::-1], axis=1)[:, ::-1]
-    wrap_next = first_ge[:, :1]
-    nxt = np.concatenate([first_ge[:, 1:], wrap_next], axis=1)
-    nxt = np.where(nxt >= width, wrap_next, nxt)
+    """For each slot of a slot-major ``(K, M)`` mask, the previous and next alive slot in
+    cyclic order (a loop over the K slots, vectorised over the M rings)."""
+    width, m = alive.shape
+    prev = np.empty((width, m), np.int64)
+    nxt = np.empty((width, m), np.int64)
+    last = np.full(m, -1)
+    for j in range(width):
+        prev[j] = last
+        last = np.where(alive[j], j, last)
+    first = np.full(m, width)
+    for j in range(width - 1, -1, -1):
+        nxt[j] = first
+        first = np.where(alive[j], j, first)
+    prev = np.where(prev < 0, last, prev)
+    nxt = np.where(nxt >= width, first, nxt)
     return prev, nxt
 
 
 def _local_rings(points, frames, centres, nbr, r_out):
     """First rings of ``centres`` from their candidate neighbours ``nbr`` ``(M, K)``.
 
-    Returns ring vertices ``(M, K)`` (counter-clockwise, the open gap last, padded with -1),
-    their count, and per-row flags: open, tie, certified, dropped on-normal neighbour.
+    Candidates ``-1`` are padding. Returns ring vertices ``(M, K)`` (counter-clockwise, the
+    open gap last, padded with -1), their count, per-row flags (open, tie, certified, dropped
+    on-normal neighbour) and the reach: the largest circumdiameter of the ring's triangles
+    (infinite for an open ring), beyond which no further point can change the ring.
+    Internally slot-major ``(K, M)``, so that every step is contiguous over the rings.
     """
     m_rows, width = nbr.shape
-    rows = np.arange(m_rows)[:, None]
-    diff = points[nbr] - points[centres, None, :]
-    y = np.einsum("mkd,mdt->mkt", diff, frames[centres])  # eq. 2 in the frame's coordinates
-    r2 = np.einsum("mkt,mkt->mk", y, y)
-    d2 = np.einsum("mkd,mkd->mk", diff, diff)
-    on_normal = r2 <= 1e-16 * d2
+    cols = np.arange(m_rows)
+    nbr = np.ascontiguousarray(nbr.T)
+    padding = nbr < 0
+    nbr = np.where(padding, centres, nbr)
+    diff = points[nbr] - points[centres]  # (K, M, n)
+    frame = frames[centres]
+    y0 = np.einsum("kmd,md->km", diff, frame[:, :, 0])  # eq. 2 in the frame's coordinates
+    y1 = np.einsum("kmd,md->km", diff, frame[:, :, 1])
+    d2 = np.einsum("kmd,kmd->km", diff, diff)
+    r2 = y0 * y0 + y1 * y1
+    on_normal = (r2 <= 1e-16 * d2) & ~padding
     # Departure from eq. 2: keep the projected direction but give it the length in R^n, as in
     # geodesic polar coordinates. Orthogonal projection shortens far neighbours, which biases
     # every centre towards its own diagonal of a nearly cocircular quadrilateral and makes
     # neighbouring rings overlap on curved, coarsely sampled surfaces (+1.2% area on spot).
-    y = y * np.sqrt(d2 / np.where(on_normal, 1.0, r2))[..., None]
-    r2 = d2
-    theta = np.arctan2(y[..., 1], y[..., 0])
+    scale = np.sqrt(d2 / np.where(on_normal | padding, 1.0, r2))
+    theta = np.arctan2(y1, y0)
     theta[theta == -np.pi] = np.pi
-    order = np.argsort(theta, axis=1)
-    theta = theta[rows, order]
-    nbr = nbr[rows, order]
-    z = (y / np.maximum(r2, np.finfo(float).tiny)[..., None])[rows, order]
-    alive = ~on_normal[rows, order]
+    order = np.argsort(theta, axis=0) * m_rows + cols
+    theta, d2, nbr = theta.take(order), d2.take(order), nbr.take(order)
+    y0, y1 = (y0 * scale).take(order), (y1 * scale).take(order)
+    alive = ~(on_normal | padding).take(order)
+    inv = 1.0 / np.maximum(d2, np.finfo(float).tiny)
+    zx, zy = y0 * inv, y1 * inv  # the inversion y -> y / |y|^2
     # Of neighbours on one ray from the centre only the nearest can be a Delaunay neighbour:
     # the others invert onto the segment between the origin and its image.
-    new_ray = np.ones((m_rows, width), bool)
-    new_ray[:, 1:] = np.diff(theta, axis=1) > _GAP_TOL
+    new_ray = np.ones((width, m_rows), bool)
+    new_ray[1:] = np.diff(theta, axis=0) > _GAP_TOL
     if not new_ray.all():
-        dist2 = np.where(alive, r2[rows, order], np.inf).reshape(-1)
-        starts = np.flatnonzero(new_ray.reshape(-1))
-        ray = np.cumsum(new_ray.reshape(-1)) - 1
-        alive &= (dist2 <= np.minimum.reduceat(dist2, starts)[ray]).reshape(m_rows, width)
+        best = np.where(alive, d2, np.inf)
+        for j in range(1, width):
+            best[j] = np.where(new_ray[j], best[j], np.minimum(best[j], best[j - 1]))
+        for j in range(width - 2, -1, -1):
+            best[j] = np.where(new_ray[j + 1], best[j], best[j + 1])
+        alive &= d2 <= best
+
     tie = np.zeros(m_rows, bool)
-    active = np.arange(m_rows)
+    active = cols
+    slot = np.arange(width)[:, None]
     while active.size:
-        a = alive[active]
+        a = alive[:, active]
         prev, nxt = _cyclic_neighbours(a)
-        sub = active[:, None]
-        ar = np.arange(width)
-        distinct = a & (prev != ar) & (nxt != ar) & (prev != nxt)
-        gap = np.mod(theta[sub, nxt] - theta[sub, prev], 2 * np.pi)
-        za, zb, zc = z[sub, prev], z[active], z[sub, nxt]
-        u, v = zb - za, zc - zb
-        turn = u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]
-        turn = turn / np.maximum(
-            np.hypot(*np.moveaxis(u, -1, 0)) * np.hypot(*np.moveaxis(v, -1, 0)), 1e-300
+        n_act = active.size
+        ip, ic = prev * n_act + np.arange(n_act), nxt * n_act + np.arange(n_act)
+        x, y, g = zx[:, active], zy[:, active], nbr[:, active]
+        xa, ya, xc, yc = x.take(ip), y.take(ip), x.take(ic), y.take(ic)
+        ux, uy, vx, vy = x - xa, y - ya, xc - x, yc - y
+        turn = ux * vy - uy * vx
+        is_tie = turn * turn <= _TIE_TOL**2 * (ux * ux + uy * uy) * (vx * vx + vy * vy)
+        # The angle from a to c (through b) is below pi - tol: positive sine, and not a sine
+        # within tol of zero on the far side.
+        sin_ac, cos_ac = xa * yc - ya * xc, xa * xc + ya * yc
+        narrow = (sin_ac > 0) & (
+            (cos_ac > 0)
+            | (sin_ac * sin_ac > _GAP_TOL**2 * (xa * xa + ya * ya) * (xc * xc + yc * yc))
         )
-        candidate = distinct & (gap < np.pi - _GAP_TOL)
-        is_tie = np.abs(turn) <= _TIE_TOL
+        candidate = a & (prev != slot) & (nxt != slot) & (prev != nxt) & narrow
         # The global rule: keep b iff the highest index among centre, a, b, c is the centre or b.
-        g = nbr[active]
-        lower_ac = np.maximum(
-            g[np.arange(active.size)[:, None], prev], g[np.arange(active.size)[:, None], nxt]
-        )
-        keep_tie = np.maximum(g, centres[active, None]) > lower_ac
-        remove = candidate & ((turn < -_TIE_TOL) | (is_tie & ~keep_tie))
-        tie[active] |= (candidate & is_tie).any(axis=1)
-        changed = remove.any(axis=1)
-        alive[active] = a & ~remove
+        keep_tie = np.maximum(g, centres[active]) > np.maximum(g.take(ip), g.take(ic))
+        remove = candidate & np.where(is_tie, ~keep_tie, turn < 0)
+        tie[active] |= (candidate & is_tie).any(axis=0)
+        changed = remove.any(axis=0)
+        alive[:, active] = a & ~remove
         active = active[changed]
 
-    count = alive.sum(axis=1)
-    # Compact the ring to the front, keeping angular order.
-    pos = np.argsort(~alive, axis=1, kind="stable")
-    verts = nbr[rows, pos]
-    theta = theta[rows, pos]
-    yk = np.take_along_axis(y[rows, order], pos[..., None], axis=1)
-    ar = np.arange(width)
-    valid = ar[None, :] < count[:, None]
-    nxt = np.where(ar + 1 < count[:, None], ar + 1, 0)
-    gap = np.mod(theta[rows, nxt] - theta, 2 * np.pi)
-    gap = np.where(valid, gap, 0.0)
-    gap = np.where(count[:, None] == 1, 2 * np.pi, gap)
-    is_open = (gap >= np.pi - _GAP_TOL).any(axis=1) | (count < 3)
-    # Rotate open rings so the open gap is between the last and the first vertex.
-    start = np.where(is_open, np.argmax(gap, axis=1) + 1, 0)
-    shift = np.where(valid, (ar + start[:, None]) % np.maximum(count, 1)[:, None], ar)
-    verts = np.where(valid, verts[rows, shift], -1)
-    yk = yk[rows, shift]
+    count = alive.sum(axis=0)
+    # Compact each ring to the front, keeping angular order, and rotate open rings so that the
+    # open gap falls between the last and the first vertex.
+    pos = np.argsort(~alive, axis=0, kind="stable") * m_rows + cols
+    verts, theta, y0, y1 = nbr.take(pos), theta.take(pos), y0.take(pos), y1.take(pos)
+    valid = slot < count
+    nxt = np.where(slot + 1 < count, slot + 1, 0) * m_rows + cols
+    gap = np.where(valid, np.mod(theta.take(nxt) - theta, 2 * np.pi), 0.0)
+    gap[0, count == 1] = 2 * np.pi
+    is_open = (gap >= np.pi - _GAP_TOL).any(axis=0) | (count < 3)
+    start = np.where(is_open, np.argmax(gap, axis=0) + 1, 0)
+    shift = np.where(valid, (slot + start) % np.maximum(count, 1), slot) * m_rows + cols
+    verts = np.where(valid, verts.take(shift), -1)
+    ax, ay = y0.take(shift), y1.take(shift)
     # Certification: every triangle's circumdiameter at most the distance left out.
-    a, c = yk, yk[rows, np.where(ar + 1 < count[:, None], ar + 1, 0)]
-    tri_valid = valid & ((ar + 1 < count[:, None]) | ~is_open[:, None])
-    d = 2.0 * (a[..., 0] * c[..., 1] - a[..., 1] * c[..., 0])
-    aa = np.einsum("mkt,mkt->mk", a, a)
-    cc = np.einsum("mkt,mkt->mk", c, c)
-    ux = c[..., 1] * aa - a[..., 1] * cc
-    uy = a[..., 0] * cc - c[..., 0] * aa
-    safe = np.where(tri_valid & (d != 0), d, 1.0)
-    diameter = np.where(tri_valid, 2.0 * np.hypot(ux, uy) / np.abs(safe), 0.0)
-    certified = ~is_open & (diameter.max(axis=1) <= r_out)
-    return verts, count, is_open, tie, certified, on_normal.any(axis=1)
+    nxt = np.where(slot + 1 < count, slot + 1, 0) * m_rows + cols
+    cx, cy = ax.take(nxt), ay.take(nxt)
+    tri_valid = valid & ((slot + 1 < count) | ~is_open)
+    det = 2.0 * (ax * cy - ay * cx)
+    aa, cc = ax * ax + ay * ay, cx * cx + cy * cy
+    ux, uy = cy * aa - ay * cc, ax * cc - cx * aa
+    safe = np.where(tri_valid & (det != 0), np.abs(det), 1.0)
+    diameter = np.where(tri_valid, 2.0 * np.sqrt(ux * ux + uy * uy) / safe, 0.0)
+    reach = np.where(is_open, np.inf, diameter.max(axis=0))
+    return verts.T, count, is_open, tie, reach <= r_out, on_normal.any(axis=0), reach
 
 
 # --------------------------------------------------------------------------------------------
@@ -354,13 +365,23 @@ def _outward(points, tris, mask, boundary, labels):
     comp_closed = np.bincount(labels, weights=boundary, minlength=labels.max() + 1) == 0
     centre = np.stack([np.bincount(labels, weights=points[:, d]) for d in range(3)], 1)
     centre /= np.bincount(labels)[:, None]
-    p = points[tris] - centre[labels][:, None, None, :]
-    det = np.einsum("ntd,ntd->nt", p[:, :, 0], np.cross(p[:, :, 1], p[:, :, 2]))
-    vol = np.bincount(labels, weights=np.where(mask, det, 0.0).sum(axis=1))
+    owner = labels[tris[:, :, 0][mask]]
+    a, b, c = (points[tris[:, :, s][mask]] - centre[owner] for s in range(3))
+    det = (
+        a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
+        + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
+        + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
+    )
+    vol = np.bincount(owner, weights=det, minlength=centre.shape[0])
     flip = (comp_closed & (vol < 0))[labels]
     tris = tris.copy()
     tris[flip] = tris[flip][:, :, [0, 2, 1]]
     return tris
+
+
+def _sorted_unique(keys: np.ndarray) -> np.ndarray:
+    keys = np.sort(keys)
+    return keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
 
 
 def _pattern(tris, mask, n_pts):
@@ -368,9 +389,9 @@ def _pattern(tris, mask, n_pts):
     i = tris[:, :, 0][mask].astype(np.int64)
     j = tris[:, :, 1][mask].astype(np.int64)
     k = tris[:, :, 2][mask].astype(np.int64)
-    ring_keys = np.unique(np.concatenate([i * n_pts + j, i * n_pts + k]))
+    ring_keys = _sorted_unique(np.concatenate([i * n_pts + j, i * n_pts + k]))
     ri, rj = np.divmod(ring_keys, n_pts)
-    keys = np.unique(np.concatenate([ring_keys, rj * n_pts + ri]))
+    keys = _sorted_unique(np.concatenate([ring_keys, rj * n_pts + ri]))
     row, col = np.divmod(keys, n_pts)
     counts = np.bincount(row, minlength=n_pts)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -473,15 +494,17 @@ def build_rings(
         idx[:, 1 : k0 + 1],
         (dist[:, k0 + 1] if k0 + 1 < n_query else np.full(n_pts, np.inf)),
     )
+    reach = np.zeros(n_pts)
     while True:
         out = _local_rings(pts, frames, todo, nb, r_out)
-        if out[0].shape[1] > verts.shape[1]:
-            verts = np.pad(
-                verts, ((0, 0), (0, out[0].shape[1] - verts.shape[1])), constant_values=-1
-            )
+        width = out[0].shape[1]
+        if width > verts.shape[1]:
+            verts = np.pad(verts, ((0, 0), (0, width - verts.shape[1])), constant_values=-1)
         verts[todo] = -1
-        verts[todo, : out[0].shape[1]] = out[0]
-        count[todo], is_open[todo], tie[todo], certified[todo], on_normal[todo] = out[1:]
+        verts[todo, :width] = out[0]
+        count[todo], is_open[todo], certified[todo], reach[todo] = out[1], out[2], out[4], out[6]
+        tie[todo] |= out[3]
+        on_normal[todo] |= out[5]
         k_used[todo] = kk
         redo = todo[~certified[todo]]
         if verbose:
@@ -491,11 +514,17 @@ def build_rings(
             )
         if kk >= k_max or redo.size == 0:
             break
-        kk = min(2 * kk, k_max)
-        todo = redo
+        # Grow K where the ring is not certain. Adding points never brings back a neighbour the
+        # hull step dropped, and a point beyond the ring's reach cannot change it, so the next
+        # round needs only the current ring and the new neighbours within reach.
+        k_prev, kk, todo = kk, min(2 * kk, k_max), redo
         q = min(kk + 2, n_pts)
         d2, i2 = tree.query(pts[todo], k=q, workers=-1)
-        nb, r_out = i2[:, 1 : kk + 1], (d2[:, kk + 1] if kk + 1 < q else np.full(todo.size, np.inf))
+        near = d2[:, k_prev + 1 : kk + 1] < reach[todo, None]
+        new = np.where(near, i2[:, k_prev + 1 : kk + 1], -1)
+        nb = np.concatenate([verts[todo, : max(int(count[todo].max()), 1)], new], axis=1)
+        nb = nb[:, (nb >= 0).any(axis=0)]
+        r_out = d2[:, kk + 1] if kk + 1 < q else np.full(todo.size, np.inf)
 
     width = max(int(count.max()), 1)
     tris, mask = _triangles_from_rings(verts[:, :width], count, is_open)

@@ -87,7 +87,9 @@ def pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
     return normal * sign[:, None]
 
 
-def volume(points: jax.Array, rings: Rings, *, method: str = "tetra") -> jax.Array:
+def volume(
+    points: jax.Array, rings: Rings, *, method: str = "tetra", allow_open: bool = False
+) -> jax.Array:
     """Volume enclosed by a closed surface in R^3 (eq. 19-20, or signed tetrahedra).
 
     Args:
@@ -102,6 +104,11 @@ def volume(points: jax.Array, rings: Rings, *, method: str = "tetra") -> jax.Arr
             the geodesic spheres of Table 1 it is 1.2-1.7x more accurate than eq. 20, and
             on real shapes several times more (see ``benchmarks/``).
 
+        allow_open: compute even when some rings are open. For a cloud sampled from a closed
+            surface where a few rings could not be closed (thin or sharp parts, see
+            ``rings.boundary``), the result is then an approximation that misses their
+            share; for a surface with a real boundary it is meaningless.
+
     Returns:
         A scalar, positive for the outward orientation ``build_rings`` gives; differentiable
         in ``points``.
@@ -114,10 +121,11 @@ def volume(points: jax.Array, rings: Rings, *, method: str = "tetra") -> jax.Arr
         raise ValueError(f"method must be 'tetra' or 'pca', got {method!r}")
     if rings.dim != 3:
         raise ValueError(f"volume needs a closed surface in R^3, but points live in R^{rings.dim}")
-    if rings.n_boundary:
+    if rings.n_boundary and not allow_open:
         raise ValueError(
             f"volume needs a closed surface, but {rings.n_boundary} rings are open (boundary "
-            "points, see rings.boundary); a surface with boundary encloses no volume"
+            "points, see rings.boundary); a surface with boundary encloses no volume "
+            "(pass allow_open=True if the surface is closed and only a few rings failed)"
         )
     return _volume(_validate.kernel_points(points, rings), rings, method)
 

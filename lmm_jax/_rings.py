@@ -52,7 +52,7 @@ __all__ = [
 # Bits of ``Rings.repairs``.
 REPAIR_TIE = 1  # a cocircular tie in the ring was decided by the global rule
 REPAIR_UNCERTIFIED = 2  # not certified at the largest K: a farther point could change the ring
-REPAIR_ORIENTATION = 4  # the tangent frame disagrees with a neighbour's (non-orientable or noisy)
+REPAIR_ORIENTATION = 4  # lists a shared triangle against a neighbour (non-orientable or folded)
 REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out of the ring
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
@@ -165,31 +165,65 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     return evecs[:, :, [-1, -2]].copy()
 
 
-def _orient_frames(frames: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Flip frames so neighbouring tangent planes agree in orientation (any ambient dimension).
+def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``|sum_t B_t| / sum_t |B_t|`` over each ring's triangle bivectors ``B_t = e1 ^ e2``.
 
-    The relative orientation of two frames is the sign of ``det(E_i^T E_j)``. It is propagated
-    along a minimum spanning tree of the neighbour graph weighted by ``1 - |det|`` (Hoppe et al.
-    1992), with the path products taken by pointer jumping instead of a sequential traversal.
-    Returns the frames and a bool mask of points that still disagree with a neighbour.
+    1 for a ring that lies flat like a disk, small for a ring folded over itself (a PCA plane
+    that missed the surface). Independent of the ring's orientation; any dimension.
     """
-    n_pts = frames.shape[0]
-    if frames.shape[1] == 2:  # planar: every frame is the identity already
-        return frames, np.zeros(n_pts, bool)
-    m = min(knn.shape[1] - 1, 8)
-    rows = np.repeat(np.arange(n_pts), m)
-    cols = knn[:, 1 : m + 1].reshape(-1)
+    p = points[tris]
+    e1, e2 = p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]
+    e1, e2 = e1 * mask[..., None], e2 * mask[..., None]
+    if points.shape[1] == 3:
+        b = np.cross(e1, e2)
+        return np.linalg.norm(b.sum(axis=1), axis=1) / np.maximum(
+            np.linalg.norm(b, axis=2).sum(axis=1), 1e-300
+        )
+    big = np.einsum("mti,mtj->mij", e1, e2)
+    total = big - np.swapaxes(big, 1, 2)
+    g11, g22 = np.einsum("mti,mti->mt", e1, e1), np.einsum("mti,mti->mt", e2, e2)
+    g12 = np.einsum("mti,mti->mt", e1, e2)
+    each = np.sqrt(2 * np.maximum(g11 * g22 - g12 * g12, 0)).sum(axis=1)
+    return np.linalg.norm(total, axis=(1, 2)) / np.maximum(each, 1e-300)
 
-    def rel(a, b):
-        fa, fb = frames[a], frames[b]
-        g = [[np.einsum("ed,ed->e", fa[:, :, s], fb[:, :, t]) for t in (0, 1)] for s in (0, 1)]
-        return g[0][0] * g[1][1] - g[0][1] * g[1][0]
 
-    det = rel(rows, cols)
-    graph = sp.coo_matrix((1.001 - np.abs(det), (rows, cols)), shape=(n_pts, n_pts)).tocsr()
-    tree = csgraph.minimum_spanning_tree(graph.maximum(graph.T))
-    tree = (tree + tree.T).tocoo()
-    n_comp, labels = csgraph.connected_components(tree, directed=False)
+def _orient_rings(tris: np.ndarray, mask: np.ndarray, n_pts: int, flatness: np.ndarray):
+    """Choose each ring's orientation so that rings sharing a triangle traverse it alike.
+
+    Rings come out counter-clockwise in their own PCA frame, whose sign is arbitrary. Two rings
+    that contain the same triangle agree when they list it in the same cyclic order, a purely
+    combinatorial test that, unlike comparing PCA frames of nearest neighbours, does not couple
+    the two sides of a thin part. The relative signs are propagated along a spanning tree of
+    the "shares a triangle" graph, with path products by pointer jumping (no sequential
+    traversal). Works in any ambient dimension. Returns ``(flip, conflict)`` bool masks:
+    rings to reverse, and rings that still disagree with a neighbour (non-orientable surface or
+    inconsistent rings).
+    """
+    t = tris[mask].astype(np.int64)  # (E, 3) with the owner first
+    owner = t[:, 0]
+    s = np.sort(t, axis=1)
+    inversions = (t[:, 0] > t[:, 1]).astype(int) + (t[:, 0] > t[:, 2]) + (t[:, 1] > t[:, 2])
+    parity = 1 - 2 * (inversions % 2)  # +1 when (i, j, k) is a rotation of the sorted triple
+    key = (s[:, 0] * n_pts + s[:, 1]) * n_pts + s[:, 2]
+    order = np.argsort(key, kind="stable")
+    key, owner, parity = key[order], owner[order], parity[order]
+    first = np.concatenate([[True], key[1:] != key[:-1]])
+    head = np.maximum.accumulate(np.where(first, np.arange(key.size), 0))
+    pair = ~first
+    a, b = owner[head[pair]], owner[pair]
+    rel = parity[head[pair]] * parity[pair]
+    # Trust a pair of rings by how well they agree: the spanning tree prefers pairs sharing
+    # two triangles listed alike over pairs sharing one, and those over pairs that disagree.
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    pair_key, inverse = np.unique(lo * n_pts + hi, return_inverse=True)
+    agree = np.bincount(inverse, weights=rel)
+    shared = np.bincount(inverse)
+    pa, pb = np.divmod(pair_key, n_pts)
+    weight = np.where(np.abs(agree) < shared, 3.0, np.where(shared >= 2, 1.0, 2.0))
+    weight = weight + 4.0 * (2.0 - flatness[pa] - flatness[pb])
+    graph = sp.coo_matrix((weight, (pa, pb)), shape=(n_pts, n_pts)).tocsr()
+    tree = csgraph.minimum_spanning_tree(graph).tocoo()
+    n_comp, labels = csgraph.connected_components(graph, directed=False)
     _, roots = np.unique(labels, return_index=True)
     # A super-root joined to one point per component makes the forest a single tree.
     r = np.concatenate([tree.row, np.full(n_comp, n_pts)])
@@ -197,21 +231,24 @@ def _orient_frames(frames: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.
     full = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(n_pts + 1, n_pts + 1)).tocsr()
     _, pred = csgraph.breadth_first_order(full, n_pts, directed=False, return_predecessors=True)
     pred[n_pts] = n_pts
+    # Relative sign of each tree edge (node, pred): look it up among the shared triangles.
+    pair_rel = np.where(agree < 0, -1.0, 1.0)
+    edge_key = np.concatenate([pair_key, pb * n_pts + pa])
+    edge_rel = np.concatenate([pair_rel, pair_rel])
+    srt = np.argsort(edge_key)
+    edge_key, edge_rel = edge_key[srt], edge_rel[srt]
     sign = np.ones(n_pts + 1)
-    inner = pred[:n_pts] != n_pts
-    idx = np.flatnonzero(inner)
-    sign[idx] = np.sign(rel(idx, pred[idx]))
-    sign[sign == 0] = 1.0
+    inner = np.flatnonzero(pred[:n_pts] != n_pts)
+    sign[inner] = edge_rel[np.searchsorted(edge_key, inner * n_pts + pred[inner])]
     while (pred != n_pts).any():  # pointer jumping: sign becomes the product up to the root
         sign = sign * sign[pred]
         pred = pred[pred]
-    frames = frames.copy()
-    frames[:, :, 1] *= sign[:n_pts, None]
+    sign = sign[:n_pts]
+    bad = sign[a] * sign[b] * rel < 0
     conflict = np.zeros(n_pts, bool)
-    bad = det * sign[rows] * sign[cols] < -0.5
-    conflict[rows[bad]] = True
-    conflict[cols[bad]] = True
-    return frames, conflict
+    conflict[a[bad]] = True
+    conflict[b[bad]] = True
+    return sign < 0, conflict, labels
 
 
 # --------------------------------------------------------------------------------------------
@@ -358,6 +395,16 @@ def _triangles_from_rings(verts, count, is_open):
     return tris, mask[:, :t]
 
 
+def _reverse(tris, mask, flip):
+    """Reverse the rings where ``flip``: the triangle order and each triangle's orientation."""
+    count = mask.sum(axis=1, keepdims=True)
+    ar = np.arange(mask.shape[1])
+    order = np.where(flip[:, None] & mask, count - 1 - ar, ar)
+    out = np.take_along_axis(tris, order[:, :, None], axis=1)
+    out[flip] = out[flip][:, :, [0, 2, 1]]
+    return out
+
+
 def _outward(points, tris, mask, boundary, labels):
     """Flip closed components in R^3 whose ring triangles enclose negative volume."""
     if points.shape[1] != 3:
@@ -373,10 +420,7 @@ def _outward(points, tris, mask, boundary, labels):
         + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
     )
     vol = np.bincount(owner, weights=det, minlength=centre.shape[0])
-    flip = (comp_closed & (vol < 0))[labels]
-    tris = tris.copy()
-    tris[flip] = tris[flip][:, :, [0, 2, 1]]
-    return tris
+    return _reverse(tris, mask, (comp_closed & (vol < 0))[labels])
 
 
 def _sorted_unique(keys: np.ndarray) -> np.ndarray:
@@ -479,7 +523,6 @@ def build_rings(
             "points = np.unique(points, axis=0)"
         )
     frames = _pca_frames(pts, idx[:, : kp + 1])
-    frames, conflict = _orient_frames(frames, idx[:, : kp + 1])
 
     verts = np.full((n_pts, k0), -1, np.int64)
     count = np.zeros(n_pts, np.int64)
@@ -488,13 +531,11 @@ def build_rings(
     certified = np.zeros(n_pts, bool)
     on_normal = np.zeros(n_pts, bool)
     k_used = np.full(n_pts, k0, np.int64)
+    reach = np.zeros(n_pts)
     todo = np.arange(n_pts)
     kk = k0
-    nb, r_out = (
-        idx[:, 1 : k0 + 1],
-        (dist[:, k0 + 1] if k0 + 1 < n_query else np.full(n_pts, np.inf)),
-    )
-    reach = np.zeros(n_pts)
+    nb = idx[:, 1 : k0 + 1]
+    r_out = dist[:, k0 + 1] if k0 + 1 < n_query else np.full(n_pts, np.inf)
     while True:
         out = _local_rings(pts, frames, todo, nb, r_out)
         width = out[0].shape[1]
@@ -528,14 +569,8 @@ def build_rings(
 
     width = max(int(count.max()), 1)
     tris, mask = _triangles_from_rings(verts[:, :width], count, is_open)
-    graph = sp.coo_matrix(
-        (
-            np.ones(int(mask.sum()) * 2),
-            (np.repeat(tris[:, :, 0][mask], 2), tris[:, :, 1:][mask].reshape(-1)),
-        ),
-        shape=(n_pts, n_pts),
-    )
-    _, labels = csgraph.connected_components(graph, directed=False)
+    flip, conflict, labels = _orient_rings(tris, mask, n_pts, _ring_flatness(pts, tris, mask))
+    tris = _reverse(tris, mask, flip)
     tris = _outward(pts, tris, mask, is_open, labels)
     neighbors, nmask, twin, in_ring, slots = _pattern(tris, mask, n_pts)
 

@@ -4,11 +4,20 @@ Connectivity is built once on the host (:func:`build_rings`); every geometric qu
 pure, differentiable JAX function of the points.
 """
 
-from ._examples import embed, flat_torus, icosphere, planar_grid, random_ellipsoid, random_sphere
+from ._examples import (
+    embed,
+    flat_torus,
+    icosphere,
+    planar_grid,
+    random_ellipsoid,
+    random_hemisphere,
+    random_sphere,
+)
 from ._geometry import TriangleGeometry, triangle_geometry
 from ._integrals import area, integrate, pca_normals, volume
-from ._matrices import RingMatrix, mass_matrix
+from ._matrices import RingMatrix, mass_matrix, stiffness_matrix
 from ._operators import divergence, gradient, laplacian
+from ._pde import heat, poisson
 from ._rings import (
     REPAIR_ON_NORMAL,
     REPAIR_ORIENTATION,
@@ -17,6 +26,7 @@ from ._rings import (
     Rings,
     build_rings,
 )
+from ._spectrum import eigs
 
 __version__ = "0.1.0"
 
@@ -34,6 +44,10 @@ __all__ = [
     "laplacian",
     "RingMatrix",
     "mass_matrix",
+    "stiffness_matrix",
+    "eigs",
+    "poisson",
+    "heat",
     "integrate",
     "area",
     "volume",
@@ -42,6 +56,7 @@ __all__ = [
     "random_sphere",
     "flat_torus",
     "random_ellipsoid",
+    "random_hemisphere",
     "planar_grid",
     "embed",
 ]

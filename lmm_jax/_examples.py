@@ -9,6 +9,7 @@ __all__ = [
     "random_sphere",
     "flat_torus",
     "random_ellipsoid",
+    "random_hemisphere",
     "planar_grid",
     "embed",
 ]
@@ -89,6 +90,21 @@ def random_sphere(n: int, *, seed: int | None = 0) -> np.ndarray:
     """``n`` i.i.d. uniform random points on the unit sphere in R^3, float64 ``(n, 3)``."""
     x = _rng(seed).standard_normal((n, 3))
     return x / np.linalg.norm(x, axis=1, keepdims=True)
+
+
+def random_hemisphere(n: int, n_rim: int | None = None, *, seed: int | None = 0) -> np.ndarray:
+    """The upper unit hemisphere with a sampled boundary: ``n`` i.i.d. uniform points with
+    ``z > 0`` and ``n_rim`` equally spaced points on the equator (default ``2 sqrt(n)``, close to
+    the interior spacing); float64 ``(n + n_rim, 3)``.
+
+    The rim matters: an i.i.d. sample alone has a ragged boundary whose Delaunay rings are long
+    slivers, which spoil Neumann eigenvalues by tens of percent.
+    """
+    x = random_sphere(n, seed=seed)
+    x[:, 2] = np.abs(x[:, 2])  # a reflection: still uniform on the upper half
+    m = int(round(2 * np.sqrt(n))) if n_rim is None else n_rim
+    a = 2 * np.pi * np.arange(m) / m
+    return np.concatenate([x, np.stack([np.cos(a), np.sin(a), np.zeros(m)], axis=1)])
 
 
 def random_ellipsoid(n: int, axes=(1.0, 0.8, 0.6), *, seed: int | None = 0) -> np.ndarray:

@@ -20,7 +20,7 @@ from . import _validate
 from ._geometry import _geometry, ring_sum
 from ._rings import Rings
 
-__all__ = ["RingMatrix", "mass_matrix"]
+__all__ = ["RingMatrix", "mass_matrix", "stiffness_matrix"]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -119,7 +119,7 @@ def scatter_to_slots(values: jax.Array, rings: Rings) -> jax.Array:
     return out.reshape(n, width)
 
 
-def symmetrize(a: jax.Array, rings: Rings) -> jax.Array:
+def symmetrize_pattern(a: jax.Array, rings: Rings) -> jax.Array:
     """``(a_ij + a_ji) / 2`` on the neighbour pattern (eq. 14-15, 24)."""
     return 0.5 * (a + a.reshape(-1)[rings.twin])
 
@@ -148,8 +148,51 @@ def mass_matrix(points: jax.Array, rings: Rings, lumped: bool = False) -> RingMa
 def _mass(points: jax.Array, rings: Rings, lumped: bool) -> RingMatrix:
     geo = _geometry(points, rings)
     a = jnp.where(geo.valid, geo.area / 12.0, 0.0)
-    off = symmetrize(scatter_to_slots(jnp.stack([a, a], axis=-1), rings), rings)
+    off = symmetrize_pattern(scatter_to_slots(jnp.stack([a, a], axis=-1), rings), rings)
     diag = ring_sum(geo.area, geo) / 6.0
     if lumped:
         return RingMatrix(diag + jnp.sum(off, axis=1), None, rings.neighbors)
     return RingMatrix(diag, off, rings.neighbors)
+
+
+def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select") -> RingMatrix:
+    """Stiffness matrix of the point cloud (eq. 23-25), positive semi-definite convention.
+
+    ``A_ij = -(cot a_ij + cot b_ij) / 2`` from the ring of ``i`` (eq. 23; ``0`` when ``j`` is
+    not in that ring). Off the diagonal, ``"average"`` takes ``(A_ij + A_ji) / 2`` (eq. 24) and
+    ``"select"`` (default) takes ``max(A_ij, A_ji)`` when both are ``<= 0`` and
+    ``min(A_ij, A_ji)`` otherwise (eq. 25): no coupling unless each point is in the other's
+    ring, and the better-shaped triangles where both are. The diagonal is minus the row sum, so
+    constants are in the kernel; ``S`` approximates ``-Delta`` weakly (``u^T S u`` is the
+    Dirichlet energy) and its generalized eigenvalues with the mass matrix are ``>= 0`` up to
+    obtuse-triangle effects.
+
+    Args:
+        points: ``(N, n)`` float32 or float64.
+        rings: from :func:`lmm_jax.build_rings`.
+        symmetrize: ``"select"`` (eq. 25) or ``"average"`` (eq. 24).
+
+    Returns:
+        :class:`RingMatrix`, symmetric, in the dtype of ``points``. Differentiable with respect
+        to ``points`` (at ties of eq. 25 the derivative is the average of both sides).
+    """
+    if symmetrize not in ("select", "average"):
+        raise ValueError(
+            f"symmetrize must be 'select' (eq. 25) or 'average' (eq. 24), got {symmetrize!r}"
+        )
+    return _stiffness(_validate.kernel_points(points, rings), rings, symmetrize)
+
+
+@functools.partial(jax.jit, static_argnames="symmetrize")
+def _stiffness(points: jax.Array, rings: Rings, symmetrize: str) -> RingMatrix:
+    geo = _geometry(points, rings)
+    # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k).
+    w = -0.5 * jnp.stack([geo.cot[..., 2], geo.cot[..., 1]], axis=-1)
+    a = scatter_to_slots(jnp.where(geo.valid[..., None], w, 0.0), rings)
+    if symmetrize == "average":
+        off = symmetrize_pattern(a, rings)
+    else:
+        at = a.reshape(-1)[rings.twin]
+        off = jnp.where((a <= 0) & (at <= 0), jnp.maximum(a, at), jnp.minimum(a, at))
+    off = jnp.where(rings.neighbor_mask, off, 0.0)
+    return RingMatrix(-jnp.sum(off, axis=1), off, rings.neighbors)

@@ -89,6 +89,7 @@ class Rings:
         knn: ``(N, k_pca)`` the PCA neighbourhood of each point (for PCA normals).
         n_points, dim: the cloud's shape ``(N, n)``; static under ``jit``.
         n_boundary: number of open rings; static.
+        n_components: connected components of the ring graph; static.
     """
 
     triangles: jax.Array
@@ -105,6 +106,7 @@ class Rings:
     n_points: int = dataclasses.field(metadata=dict(static=True))
     dim: int = dataclasses.field(metadata=dict(static=True))
     n_boundary: int = dataclasses.field(metadata=dict(static=True))
+    n_components: int = dataclasses.field(metadata=dict(static=True))
 
     @property
     def closed(self) -> bool:
@@ -129,6 +131,7 @@ class Rings:
             "triangles_mean": float(tri_count.mean()),
             "triangles_max": int(tri_count.max()),
             "boundary": int(self.n_boundary),
+            "components": int(self.n_components),
             "ties": int(np.count_nonzero(repairs & REPAIR_TIE)),
             "uncertified": int(np.count_nonzero(repairs & REPAIR_UNCERTIFIED)),
             "orientation_conflicts": int(np.count_nonzero(repairs & REPAIR_ORIENTATION)),
@@ -596,4 +599,5 @@ def build_rings(
         n_points=n_pts,
         dim=dim,
         n_boundary=int(is_open.sum()),
+        n_components=int(labels.max()) + 1,
     )

@@ -1,0 +1,136 @@
+"""Linear PDEs on the cloud: Poisson and heat flow, differentiable (paper section 3.1).
+
+Both are Galerkin problems with the stiffness and mass matrices of the rings, solved by
+conjugate gradients in JAX. ``jax.scipy.sparse.linalg.cg`` goes through
+``jax.lax.custom_linear_solve``, so derivatives with respect to ``points`` and the data are
+implicit (one more solve with the same operator), never an unrolled iteration.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import jax.numpy as jnp
+from jax.scipy.sparse.linalg import cg
+
+from . import _validate
+from ._matrices import mass_matrix, stiffness_matrix
+from ._rings import Rings
+
+__all__ = ["poisson", "heat"]
+
+
+def _check_solver(tol: float, maxiter: int | None) -> None:
+    if not 0 < tol < 1:
+        raise ValueError(f"tol must be in (0, 1), got {tol}")
+    if maxiter is not None:
+        _validate.integer("maxiter", maxiter, 1, 10**9)
+
+
+def poisson(
+    points: jax.Array,
+    rings: Rings,
+    f: jax.Array,
+    *,
+    lumped: bool = False,
+    symmetrize: str = "select",
+    tol: float = 1e-10,
+    maxiter: int | None = None,
+) -> jax.Array:
+    """Solve ``-Delta u = f`` weakly: ``S u = M f`` with zero-mean ``u``.
+
+    The compatibility condition of the closed (or Neumann) problem is imposed by removing the
+    mean of ``f`` (``f - (1^T M f) / (1^T M 1)``); the solution is the one with
+    ``1^T M u = 0``. The system ``(S + M 1 1^T M / (1^T M 1)) u = M f`` is solved, which is
+    positive definite for a connected cloud and has the same solution.
+
+    Args:
+        points: ``(N, n)`` float.
+        rings: from :func:`lmm_jax.build_rings`; one connected component.
+        f: ``(N,)`` right-hand side at the points.
+        lumped, symmetrize: the mass and stiffness matrices used (see :func:`eigs`).
+        tol, maxiter: conjugate-gradient tolerance (relative residual) and iteration cap.
+
+    Returns:
+        ``(N,)`` solution; differentiable in ``points`` and ``f`` (implicitly).
+    """
+    points = _validate.kernel_points(points, rings)
+    f = _validate.point_field("f", f, rings.n_points, points.dtype)
+    if f.ndim != 1:
+        raise ValueError(f"f must have shape ({rings.n_points},), got {f.shape}")
+    _check_solver(tol, maxiter)
+    if rings.n_components > 1:
+        raise ValueError(
+            f"poisson needs a connected cloud, but the rings form {rings.n_components} "
+            "components (the solution would be defined only up to one constant each)"
+        )
+    return _poisson(points, rings, f, lumped, symmetrize, tol, maxiter)
+
+
+@functools.partial(jax.jit, static_argnums=(3, 4, 5, 6))
+def _poisson(points, rings, f, lumped, symmetrize, tol, maxiter):
+    s = stiffness_matrix(points, rings, symmetrize)
+    m = mass_matrix(points, rings, lumped=lumped)
+    w = m @ jnp.ones_like(f)  # M 1
+    total = jnp.sum(w)
+    rhs = m @ f - w * (jnp.dot(w, f) / total)
+
+    def operator(u):
+        return s @ u + w * (jnp.dot(w, u) / total)
+
+    u, _ = cg(operator, rhs, tol=tol, maxiter=maxiter)
+    return u
+
+
+def heat(
+    points: jax.Array,
+    rings: Rings,
+    u0: jax.Array,
+    t: float,
+    *,
+    steps: int = 1,
+    lumped: bool = False,
+    symmetrize: str = "select",
+    tol: float = 1e-10,
+    maxiter: int | None = None,
+) -> jax.Array:
+    """Heat flow ``du/dt = Delta u`` by implicit Euler: ``(M + dt S) u_{n+1} = M u_n``.
+
+    Args:
+        points: ``(N, n)`` float.
+        rings: from :func:`lmm_jax.build_rings`.
+        u0: ``(N,)`` initial values.
+        t: final time (``> 0``); ``steps`` equal steps of ``dt = t / steps``.
+        steps: number of implicit steps (first-order accurate in ``dt``).
+        lumped, symmetrize, tol, maxiter: as in :func:`poisson`.
+
+    Returns:
+        ``(N,)`` the solution at time ``t``; differentiable in ``points``, ``u0`` and ``t``.
+        On open surfaces the boundary condition is the natural (Neumann) one.
+    """
+    points = _validate.kernel_points(points, rings)
+    u0 = _validate.point_field("u0", u0, rings.n_points, points.dtype)
+    if u0.ndim != 1:
+        raise ValueError(f"u0 must have shape ({rings.n_points},), got {u0.shape}")
+    steps = _validate.integer("steps", steps, 1, 10**6)
+    _check_solver(tol, maxiter)
+    if not isinstance(t, jax.core.Tracer) and not float(t) > 0:
+        raise ValueError(f"t must be positive, got {t}")
+    return _heat(
+        points, rings, u0, jnp.asarray(t, points.dtype), steps, lumped, symmetrize, tol, maxiter
+    )
+
+
+@functools.partial(jax.jit, static_argnums=(4, 5, 6, 7, 8))
+def _heat(points, rings, u0, t, steps, lumped, symmetrize, tol, maxiter):
+    s = stiffness_matrix(points, rings, symmetrize)
+    m = mass_matrix(points, rings, lumped=lumped)
+    dt = t / steps
+
+    def step(u, _):
+        u, _ = cg(lambda x: m @ x + dt * (s @ x), m @ u, x0=u, tol=tol, maxiter=maxiter)
+        return u, None
+
+    u, _ = jax.lax.scan(step, u0, None, length=steps)
+    return u

@@ -1,0 +1,202 @@
+"""Laplace-Beltrami eigenpairs: the paper's Fig. 4, Neumann, R^4, gradients, invariance, errors."""
+
+import warnings
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.sparse.linalg as spla
+
+import lmm_jax as lmm
+
+# Paper, Fig. 4 (uniform sphere): E_max for lambda = 20 and 72. "lmm" is the local mesh row
+# (consistent mass matrix), "fem" the mesh finite-element row, which the lumped mass reaches.
+FIG4 = {
+    "lmm": {
+        20: [0.0206, 0.0105, 0.0051, 0.0026, 0.0013],
+        72: [0.0721, 0.0363, 0.0176, 0.0090, 0.0044],
+    },
+    "fem": {
+        20: [0.0165, 0.0085, 0.0042, 0.0021, 0.0010],
+        72: [0.0660, 0.0342, 0.0169, 0.0087, 0.0043],
+    },
+}
+
+
+def e_max(values, n):
+    """Worst relative error over the 2n+1 eigenvalues that approximate n(n+1)."""
+    cluster = np.asarray(values)[n * n : (n + 1) ** 2]
+    return np.abs(cluster / (n * (n + 1)) - 1).max()
+
+
+@pytest.mark.parametrize("row, nu", [(r, nu) for r, nu in enumerate([10, 14, 20, 28, 40])])
+def test_fig4_uniform_sphere(row, nu):
+    points = lmm.icosphere(nu)
+    rings = lmm.build_rings(points)
+    consistent, _ = lmm.eigs(points, rings, 81, lumped=False, method="sparse")
+    lumped, _ = lmm.eigs(points, rings, 81, lumped=True, method="sparse")
+    for lam, n in ((20, 4), (72, 8)):
+        assert round(e_max(consistent, n), 4) == FIG4["lmm"][lam][row]
+        assert e_max(lumped, n) <= FIG4["fem"][lam][row] + 5e-5  # the printed digits
+    # Both symmetrizations agree on a consistent mesh (the paper: to 1e-10).
+    average, _ = lmm.eigs(points, rings, 25, lumped=False, symmetrize="average", method="sparse")
+    np.testing.assert_allclose(np.asarray(average), np.asarray(consistent)[:25], atol=1e-8)
+
+
+def test_random_sphere_converges():
+    errors = []
+    for n in (2000, 4000, 8000, 16000):
+        points = lmm.random_sphere(n, seed=7)
+        values, _ = lmm.eigs(points, lmm.build_rings(points), 25)
+        errors.append(e_max(values, 4))
+    assert all(b < a for a, b in zip(errors, errors[1:])), errors
+    assert errors[-1] <= 0.015
+
+
+def test_hemisphere_neumann():
+    points = lmm.random_hemisphere(8000, seed=3)
+    rings = lmm.build_rings(points)
+    assert rings.n_boundary > 0
+    values, _ = lmm.eigs(points, rings, 15)
+    exact = np.repeat([0, 2, 6, 12, 20], [1, 2, 3, 4, 5])  # l(l+1) with multiplicity l+1
+    assert abs(float(values[0])) < 1e-8
+    np.testing.assert_allclose(np.asarray(values)[1:], exact[1:], rtol=0.02)
+
+
+def test_flat_torus_r4():
+    points = lmm.flat_torus(64)
+    values, _ = lmm.eigs(points, lmm.build_rings(points), 25)
+    exact = np.sort([a * a + b * b for a in range(-3, 4) for b in range(-3, 4)])[:25]
+    np.testing.assert_allclose(np.asarray(values)[1:], exact[1:], rtol=0.01)
+
+
+def test_eigenvectors_m_orthonormal_and_dense_matches_sparse(ellipsoid):
+    points, rings = ellipsoid
+    vals_d, vecs_d = lmm.eigs(points, rings, 10, method="dense")
+    vals_s, vecs_s = lmm.eigs(points, rings, 10, method="sparse")
+    np.testing.assert_allclose(np.asarray(vals_s), np.asarray(vals_d), rtol=1e-9, atol=1e-9)
+    m = np.asarray(lmm.mass_matrix(points, rings, lumped=True).todense())  # the default
+    v = np.asarray(vecs_d)
+    np.testing.assert_allclose(v.T @ m @ v, np.eye(10), atol=1e-10)
+    s = np.asarray(lmm.stiffness_matrix(points, rings).todense())
+    np.testing.assert_allclose(s @ v, m @ v * np.asarray(vals_d), atol=1e-8)
+    # Same eigenvectors up to the documented sign rule (largest entry positive).
+    np.testing.assert_allclose(
+        np.abs(np.asarray(vecs_s)[:, 1:4].T @ m @ v[:, 1:4]), np.eye(3), atol=1e-6
+    )
+
+
+def test_stiffness_matrix_properties(ellipsoid):
+    points, rings = ellipsoid
+    for sym in ("select", "average"):
+        s = np.asarray(lmm.stiffness_matrix(points, rings, symmetrize=sym).todense())
+        np.testing.assert_allclose(s, s.T, atol=1e-14)
+        np.testing.assert_allclose(s.sum(axis=1), 0.0, atol=1e-12)  # constants in the kernel
+        assert np.linalg.eigvalsh(s).min() > -1e-10
+        # Dirichlet energy of a linear function ~ |grad|^2 * area.
+    x = points[:, 0]
+    s = lmm.stiffness_matrix(points, rings)
+    energy = float(x @ np.asarray(s @ x))
+    assert 0 < energy < float(lmm.area(points, rings))
+    with pytest.raises(ValueError, match="symmetrize"):
+        lmm.stiffness_matrix(points, rings, symmetrize="max")
+
+
+def _fd(fun, points, direction, h=1e-4):
+    return (fun(points + h * direction) - fun(points - h * direction)) / (2 * h)
+
+
+@pytest.mark.parametrize("lumped", [False, True])
+def test_eigenvalue_gradients(ellipsoid, rng, lumped):
+    points, rings = ellipsoid
+    direction = rng.standard_normal(points.shape)
+    direction /= np.linalg.norm(direction)
+    values = np.asarray(lmm.eigs(points, rings, 9, lumped=lumped)[0])
+    simple = [
+        j
+        for j in range(1, 9)
+        if min(abs(values[j] - values[j - 1]), abs(values[j + 1] - values[j]) if j < 8 else 1)
+        > 1e-2 * values[j]
+    ]
+    assert simple
+    for j in simple:
+        fun = lambda p, j=j: float(lmm.eigs(p, rings, 9, lumped=lumped)[0][j])  # noqa: E731
+        grad = jax.grad(lambda p, j=j: lmm.eigs(p, rings, 9, lumped=lumped)[0][j])(
+            jnp.asarray(points)
+        )
+        assert float(jnp.sum(grad * direction)) == pytest.approx(
+            _fd(fun, points, direction), rel=1e-5
+        )
+    # The same under jit (the host solver runs through pure_callback).
+    jitted = jax.jit(jax.grad(lambda p: jnp.sum(lmm.eigs(p, rings, 9, lumped=lumped)[0][:5])))
+    assert bool(jnp.isfinite(jitted(jnp.asarray(points))).all())
+
+
+def test_repeated_eigenvalue_cluster_sum_is_differentiable(ico10, rng):
+    """On the sphere lambda_1..3 coincide; their sum has a gradient, checked by differences."""
+    points, rings = ico10
+    direction = rng.standard_normal(points.shape)
+    direction /= np.linalg.norm(direction)
+
+    def cluster(p):
+        return jnp.sum(lmm.eigs(p, rings, 4)[0][1:4])
+
+    grad = jax.grad(cluster)(jnp.asarray(points))
+    assert float(jnp.sum(grad * direction)) == pytest.approx(
+        _fd(lambda p: float(cluster(p)), points, direction), rel=1e-5
+    )
+
+
+def test_invariance(ellipsoid, rng):
+    points, rings = ellipsoid
+    base = np.asarray(lmm.eigs(points, rings, 8)[0])[1:]
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    for moved, factor in ((points + 5.0, 1.0), (points @ q.T, 1.0), (3.0 * points, 1 / 9.0)):
+        vals = np.asarray(lmm.eigs(moved, lmm.build_rings(moved), 8)[0])[1:]
+        np.testing.assert_allclose(vals, base * factor, rtol=1e-8)
+
+
+def test_bad_k(ellipsoid):
+    points, rings = ellipsoid
+    for k, err in ((0, ValueError), (-1, ValueError), (600, ValueError), (2.5, TypeError)):
+        with pytest.raises(err, match="k must"):
+            lmm.eigs(points, rings, k)
+    with pytest.raises(ValueError, match="below N - 1"):
+        lmm.eigs(points, rings, 599, method="sparse")
+    with pytest.raises(ValueError, match="method"):
+        lmm.eigs(points, rings, 3, method="lobpcg")
+
+
+def test_disconnected_cloud_warns_and_has_one_zero_per_component():
+    a = lmm.icosphere(5)
+    points = np.concatenate([a, a + 4.0])
+    rings = lmm.build_rings(points)
+    assert rings.n_components == 2
+    with pytest.warns(UserWarning, match="2 connected components"):
+        values, _ = lmm.eigs(points, rings, 3)
+    np.testing.assert_allclose(np.asarray(values)[:2], 0.0, atol=1e-9)
+    assert float(values[2]) > 1.0
+    with pytest.raises(ValueError, match="connected"):
+        lmm.poisson(points, rings, points[:, 0])
+
+
+def test_solver_failures_are_clear(ellipsoid, monkeypatch):
+    points, rings = ellipsoid
+
+    def no_convergence(*args, **kwargs):
+        raise spla.ArpackNoConvergence("no", np.zeros(2), np.zeros((600, 2)))
+
+    monkeypatch.setattr(spla, "eigsh", no_convergence)
+    with pytest.raises(RuntimeError, match="did not converge"):
+        lmm.eigs(points, rings, 5, method="sparse")
+
+    def singular(*args, **kwargs):
+        raise RuntimeError("Factor is exactly singular")
+
+    monkeypatch.setattr(spla, "eigsh", singular)
+    with pytest.raises(RuntimeError, match="shift-invert factorization"):
+        lmm.eigs(points, rings, 5, method="sparse")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        lmm.eigs(points, rings, 5, method="dense")  # unaffected, and no warning

@@ -76,7 +76,7 @@ class Rings:
         triangle_mask: ``(N, T)`` bool, true for real triangles.
         triangle_slots: ``(N, T, 2)`` the slots of ``j`` and ``k`` in ``neighbors[i]``.
         neighbors: ``(N, J)`` the union pattern: ``j`` with ``j`` in ring(i) or ``i`` in
-            ring(j), sorted, padded with ``i``.
+            ring(j), real entries first (in no particular order), padded with ``i``.
         neighbor_mask: ``(N, J)`` bool, true for real entries.
         twin: ``(N, J)`` flat index ``j * J + s`` of the entry ``(j, i)``; padding points to
             itself. ``x.reshape(-1)[twin]`` is the transposed pattern.
@@ -277,7 +277,7 @@ def _cyclic_neighbours(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return prev, nxt
 
 
-def _local_rings(points, frames, centres, nbr, r_out):
+def _local_rings(points, frames, centres, nbr, r_out, priority):
     """First rings of ``centres`` from their candidate neighbours ``nbr`` ``(M, K)``.
 
     Candidates ``-1`` are padding. Returns ring vertices ``(M, K)`` (counter-clockwise, the
@@ -345,7 +345,10 @@ def _local_rings(points, frames, centres, nbr, r_out):
         )
         candidate = a & (prev != slot) & (nxt != slot) & (prev != nxt) & narrow
         # The global rule: keep b iff the highest index among centre, a, b, c is the centre or b.
-        keep_tie = np.maximum(g, centres[active]) > np.maximum(g.take(ip), g.take(ic))
+        pri = priority.take(g)
+        keep_tie = np.maximum(pri, priority[centres[active]]) > np.maximum(
+            pri.take(ip), pri.take(ic)
+        )
         remove = candidate & np.where(is_tie, ~keep_tie, turn < 0)
         tie[active] |= (candidate & is_tie).any(axis=0)
         changed = remove.any(axis=0)
@@ -514,6 +517,11 @@ def build_rings(
     if spread[1] <= 1e-20 * spread[0]:
         raise ValueError("points are collinear: they sample a curve, not a 2-manifold")
 
+    # Work in the k-d tree's leaf order: neighbours are then close in memory, which makes the
+    # gathers of the construction several times faster on large clouds. Results are mapped
+    # back at the end; ties are decided by the original indices.
+    order = cKDTree(pts).indices
+    pts = pts[order]
     tree = cKDTree(pts)
     n_query = min(max(k0, kp) + 2, n_pts)
     dist, idx = tree.query(pts, k=n_query, workers=-1)
@@ -522,7 +530,7 @@ def build_rings(
     if dup.any():
         raise ValueError(
             f"points has duplicate (coincident) points: {np.count_nonzero(dup)} points have a "
-            f"twin at distance 0 (first: {_validate._first_bad(dup)}); remove them first, e.g. "
+            f"twin at distance 0 (first: {_validate._first_bad(np.isin(np.arange(n_pts), order[dup]))}); remove them first, e.g. "
             "points = np.unique(points, axis=0)"
         )
     frames = _pca_frames(pts, idx[:, : kp + 1])
@@ -540,7 +548,7 @@ def build_rings(
     nb = idx[:, 1 : k0 + 1]
     r_out = dist[:, k0 + 1] if k0 + 1 < n_query else np.full(n_pts, np.inf)
     while True:
-        out = _local_rings(pts, frames, todo, nb, r_out)
+        out = _local_rings(pts, frames, todo, nb, r_out, order)
         width = out[0].shape[1]
         if width > verts.shape[1]:
             verts = np.pad(verts, ((0, 0), (0, width - verts.shape[1])), constant_values=-1)
@@ -583,19 +591,23 @@ def build_rings(
         + conflict * REPAIR_ORIENTATION
         + on_normal * REPAIR_ON_NORMAL
     ).astype(np.uint8)
+    # Back from leaf order to the caller's order: rows move, and so do index values.
+    inv = np.empty_like(order)
+    inv[order] = np.arange(n_pts)
+    twin_row, twin_slot = np.divmod(twin[inv], twin.shape[1])
     as32 = lambda a: jax.numpy.asarray(a, dtype=np.int32)  # noqa: E731
     return Rings(
-        triangles=as32(tris),
-        triangle_mask=jax.numpy.asarray(mask),
-        triangle_slots=as32(slots),
-        neighbors=as32(neighbors),
-        neighbor_mask=jax.numpy.asarray(nmask),
-        twin=as32(twin),
-        in_ring=jax.numpy.asarray(in_ring),
-        boundary=jax.numpy.asarray(is_open),
-        repairs=jax.numpy.asarray(repairs),
-        k=as32(k_used),
-        knn=as32(idx[:, : kp + 1]),
+        triangles=as32(order[tris[inv]]),
+        triangle_mask=jax.numpy.asarray(mask[inv]),
+        triangle_slots=as32(slots[inv]),
+        neighbors=as32(order[neighbors[inv]]),
+        neighbor_mask=jax.numpy.asarray(nmask[inv]),
+        twin=as32(order[twin_row] * twin.shape[1] + twin_slot),
+        in_ring=jax.numpy.asarray(in_ring[inv]),
+        boundary=jax.numpy.asarray(is_open[inv]),
+        repairs=jax.numpy.asarray(repairs[inv]),
+        k=as32(k_used[inv]),
+        knn=as32(order[idx[inv, : kp + 1]]),
         n_points=n_pts,
         dim=dim,
         n_boundary=int(is_open.sum()),

@@ -50,7 +50,7 @@ def test_random_sphere_converges():
         points = lmm.random_sphere(n, seed=7)
         values, _ = lmm.eigs(points, lmm.build_rings(points), 25)
         errors.append(e_max(values, 4))
-    assert all(b < a for a, b in zip(errors, errors[1:])), errors
+    assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors
     assert errors[-1] <= 0.015
 
 
@@ -103,8 +103,14 @@ def test_stiffness_matrix_properties(ellipsoid):
         lmm.stiffness_matrix(points, rings, symmetrize="max")
 
 
-def _fd(fun, points, direction, h=1e-4):
-    return (fun(points + h * direction) - fun(points - h * direction)) / (2 * h)
+def _fd(fun, points, direction, h=1e-3):
+    """Central difference with one Richardson step: O(h^4) truncation, so that h can stay large
+    against the ~1e-11 rounding of the eigensolver."""
+
+    def central(h):
+        return (fun(points + h * direction) - fun(points - h * direction)) / (2 * h)
+
+    return (4 * central(h / 2) - central(h)) / 3
 
 
 @pytest.mark.parametrize("lumped", [False, True])

@@ -530,7 +530,8 @@ def build_rings(
     if dup.any():
         raise ValueError(
             f"points has duplicate (coincident) points: {np.count_nonzero(dup)} points have a "
-            f"twin at distance 0 (first: {_validate._first_bad(np.isin(np.arange(n_pts), order[dup]))}); remove them first, e.g. "
+            f"twin at distance 0 (first: {_validate._first_bad(np.isin(np.arange(n_pts), order[dup]))});"
+            " remove them first, e.g. "
             "points = np.unique(points, axis=0)"
         )
     frames = _pca_frames(pts, idx[:, : kp + 1])

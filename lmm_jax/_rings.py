@@ -528,10 +528,11 @@ def build_rings(
     scale = np.sqrt(spread[0] / n_pts)
     dup = dist[:, 1] <= 1e-12 * scale
     if dup.any():
+        twins = order[dup]
         raise ValueError(
             f"points has duplicate (coincident) points: {np.count_nonzero(dup)} points have a "
-            f"twin at distance 0 (first: {_validate._first_bad(np.isin(np.arange(n_pts), order[dup]))});"
-            " remove them first, e.g. "
+            f"twin at distance 0 (first: {_validate._first_bad(np.isin(np.arange(n_pts), twins))}"
+            "); remove them first, e.g. "
             "points = np.unique(points, axis=0)"
         )
     frames = _pca_frames(pts, idx[:, : kp + 1])

@@ -6,13 +6,18 @@ JAX kernels that consume it compile once per cloud size and ``jax.vmap`` over po
 
 How a first ring is found. In the tangent plane with the centre at the origin, a neighbour q is
 a Delaunay neighbour of the centre iff some circle through the origin and q has no neighbour
-inside. Inversion ``y -> y / |y|^2`` maps circles through the origin to lines, with the inside of
-the circle mapped beyond the line, so the Delaunay neighbours are exactly the vertices of the
-convex hull of the inverted neighbours together with the origin. The hull is found for all
-points at once: sort each neighbourhood by angle and repeatedly drop, in parallel, every vertex
-that lies inside the triangle spanned by the origin and its two surviving angular neighbours
-(such a vertex is inside the hull, so dropping several at once is safe). Consecutive surviving
-neighbours span the ring triangles; an angular gap of at least pi means the ring is open.
+inside. Inversion about the centre maps circles through it to lines, with the inside of the
+circle mapped beyond the line, so the Delaunay neighbours are exactly the vertices of the convex
+hull of the inverted neighbours together with the origin. We invert in R^n, ``x -> x / |x|^2``
+about the centre, and then project onto the PCA plane (eq. 2); for a flat neighbourhood this
+is the same, and on a curved one it makes the decision for four points on a common circle in
+R^n (a cell of a grid on a cylinder or torus) the same in all four rings. The hull is found for
+all points at once: sort each neighbourhood by angle and repeatedly drop, in parallel, every
+vertex that lies inside the triangle spanned by the origin and its two surviving angular
+neighbours (such a vertex is inside the hull, so dropping several at once is safe). Of
+neighbours within 0.01 rad of one direction only the nearest is kept, which also keeps slivers
+with a near-zero angle at the centre out of the rings. Consecutive surviving neighbours span the
+ring triangles; an angular gap within 0.01 rad of pi or more means the ring is open.
 
 Ties. Cocircular neighbours (regular grids) make the Delaunay choice ambiguous and, decided by
 rounding, make neighbouring rings disagree, which leaves holes and double cover. A tie within a
@@ -20,11 +25,12 @@ relative tolerance is decided by a symbolic perturbation shared by the whole clo
 highest global index among the four is lowered on the lifting paraboloid, so every ring that
 contains the quadrilateral picks the diagonal through that point.
 
-Adaptive K. A ring computed from the K nearest neighbours is certain when the circumdisk of each
-of its triangles lies inside the disk that reaches the first neighbour left out: a circle through
-the origin lies in that disk when its diameter is at most the radius. With ``k=None`` every point
-starts at 12 neighbours and only the points whose rings are open or not yet certain are redone
-with twice as many, up to ``k_max``. Points that stay open are the boundary.
+Adaptive K. A ring computed from the K nearest neighbours is certain when no neighbour left out
+can change it: those are at least ``r_out`` away, so their images lie within ``1 / r_out`` of the
+origin, and they cannot cut the hull if every hull edge is farther from the origin than that (in
+the plane: every circumdisk of a ring triangle lies inside the disk of radius ``r_out``). With
+``k=None`` every point starts at 12 neighbours and only the points whose rings are open or not
+yet certain are redone with twice as many, up to ``k_max``. Points that stay open are the boundary.
 """
 
 from __future__ import annotations
@@ -58,7 +64,11 @@ REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out o
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
 _TIE_TOL = 1e-9  # relative tolerance of the incircle test that counts as a tie
-_GAP_TOL = 1e-9  # an angular gap within this of pi is open (origin on the hull edge)
+_RAY_TOL = 1e-2  # neighbours whose angles differ by less are on one ray from the centre
+# An angular gap within this of pi is open. Not just rounding: on a curved surface the PCA
+# plane of a boundary point tilts towards the interior, which turns the straight angle between
+# its two boundary neighbours into a sliver of nearly pi (a cylinder grid gained 7% area).
+_GAP_TOL = 1e-2
 
 
 @dataclasses.dataclass(frozen=True)
@@ -298,30 +308,31 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
     d2 = np.einsum("kmd,kmd->km", diff, diff)
     r2 = y0 * y0 + y1 * y1
     on_normal = (r2 <= 1e-16 * d2) & ~padding
-    # Departure from eq. 2: keep the projected direction but give it the length in R^n, as in
-    # geodesic polar coordinates. Orthogonal projection shortens far neighbours, which biases
-    # every centre towards its own diagonal of a nearly cocircular quadrilateral and makes
-    # neighbouring rings overlap on curved, coarsely sampled surfaces (+1.2% area on spot).
-    scale = np.sqrt(d2 / np.where(on_normal | padding, 1.0, r2))
     theta = np.arctan2(y1, y0)
     theta[theta == -np.pi] = np.pi
     order = np.argsort(theta, axis=0) * m_rows + cols
-    theta, d2, nbr = theta.take(order), d2.take(order), nbr.take(order)
-    y0, y1 = (y0 * scale).take(order), (y1 * scale).take(order)
+    theta, nbr = theta.take(order), nbr.take(order)
     alive = ~(on_normal | padding).take(order)
-    inv = 1.0 / np.maximum(d2, np.finfo(float).tiny)
-    zx, zy = y0 * inv, y1 * inv  # the inversion y -> y / |y|^2
-    # Of neighbours on one ray from the centre only the nearest can be a Delaunay neighbour:
-    # the others invert onto the segment between the origin and its image.
+    # Inversion about the centre in R^n, x -> x / |x|^2, then projection onto the tangent plane
+    # (eq. 2). Spheres through the centre become hyperplanes, so a circle through the centre
+    # and three neighbours (a cocircular cell of a grid on a cylinder, a torus, a plane) becomes
+    # a line, and every ring that contains those four points sees the same tie. Inverting in
+    # the tangent plane after projecting would make each centre decide such near-ties its own
+    # way and leave holes or double cover (+9% area on a cylinder grid, +1.1% on spot).
+    inv = (1.0 / np.where(padding, 1.0, d2)).take(order)
+    zx, zy = y0.take(order) * inv, y1.take(order) * inv
+    # On one ray from the centre only the outermost image can be a hull vertex: the others lie
+    # on the segment between it and the origin.
     new_ray = np.ones((width, m_rows), bool)
-    new_ray[1:] = np.diff(theta, axis=0) > _GAP_TOL
+    new_ray[1:] = np.diff(theta, axis=0) > _RAY_TOL
     if not new_ray.all():
-        best = np.where(alive, d2, np.inf)
+        dist = np.where(alive, d2.take(order), np.inf)
+        best = dist.copy()
         for j in range(1, width):
             best[j] = np.where(new_ray[j], best[j], np.minimum(best[j], best[j - 1]))
         for j in range(width - 2, -1, -1):
             best[j] = np.where(new_ray[j + 1], best[j], best[j + 1])
-        alive &= d2 <= best
+        alive &= dist <= best
 
     tie = np.zeros(m_rows, bool)
     active = cols
@@ -359,7 +370,7 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
     # Compact each ring to the front, keeping angular order, and rotate open rings so that the
     # open gap falls between the last and the first vertex.
     pos = np.argsort(~alive, axis=0, kind="stable") * m_rows + cols
-    verts, theta, y0, y1 = nbr.take(pos), theta.take(pos), y0.take(pos), y1.take(pos)
+    verts, theta, zx, zy = nbr.take(pos), theta.take(pos), zx.take(pos), zy.take(pos)
     valid = slot < count
     nxt = np.where(slot + 1 < count, slot + 1, 0) * m_rows + cols
     gap = np.where(valid, np.mod(theta.take(nxt) - theta, 2 * np.pi), 0.0)
@@ -368,17 +379,17 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
     start = np.where(is_open, np.argmax(gap, axis=0) + 1, 0)
     shift = np.where(valid, (slot + start) % np.maximum(count, 1), slot) * m_rows + cols
     verts = np.where(valid, verts.take(shift), -1)
-    ax, ay = y0.take(shift), y1.take(shift)
-    # Certification: every triangle's circumdiameter at most the distance left out.
+    ax, ay = zx.take(shift), zy.take(shift)
+    # Certification. A neighbour left out is at least r_out away, so its image lies within
+    # 1 / r_out of the origin; it cannot change the ring if every hull edge of the ring is
+    # farther from the origin than that. The reach is 1 / (smallest edge distance): in the plane
+    # it is the largest circumdiameter of the ring triangles.
     nxt = np.where(slot + 1 < count, slot + 1, 0) * m_rows + cols
     cx, cy = ax.take(nxt), ay.take(nxt)
     tri_valid = valid & ((slot + 1 < count) | ~is_open)
-    det = 2.0 * (ax * cy - ay * cx)
-    aa, cc = ax * ax + ay * ay, cx * cx + cy * cy
-    ux, uy = cy * aa - ay * cc, ax * cc - cx * aa
-    safe = np.where(tri_valid & (det != 0), np.abs(det), 1.0)
-    diameter = np.where(tri_valid, 2.0 * np.sqrt(ux * ux + uy * uy) / safe, 0.0)
-    reach = np.where(is_open, np.inf, diameter.max(axis=0))
+    edge = np.sqrt((cx - ax) ** 2 + (cy - ay) ** 2)
+    inv_dist = np.where(tri_valid, edge / np.maximum(np.abs(ax * cy - ay * cx), 1e-300), 0.0)
+    reach = np.where(is_open, np.inf, inv_dist.max(axis=0))
     return verts.T, count, is_open, tie, reach <= r_out, on_normal.any(axis=0), reach
 
 

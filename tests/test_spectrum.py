@@ -131,9 +131,9 @@ def test_eigenvalue_gradients(ellipsoid, rng, lumped):
         grad = jax.grad(lambda p, j=j: lmm.eigs(p, rings, 9, lumped=lumped)[0][j])(
             jnp.asarray(points)
         )
-        assert float(jnp.sum(grad * direction)) == pytest.approx(
-            _fd(fun, points, direction), rel=1e-5
-        )
+        # Relative to the gradient's size: a directional derivative can be small by chance.
+        err = abs(float(jnp.sum(grad * direction)) - _fd(fun, points, direction))
+        assert err <= 1e-5 * float(jnp.linalg.norm(grad))
     # The same under jit (the host solver runs through pure_callback).
     jitted = jax.jit(jax.grad(lambda p: jnp.sum(lmm.eigs(p, rings, 9, lumped=lumped)[0][:5])))
     assert bool(jnp.isfinite(jitted(jnp.asarray(points))).all())

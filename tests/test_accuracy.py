@@ -174,3 +174,15 @@ def test_triangle_geometry(ico10):
     e = np.asarray(geo.edges)[valid]
     np.testing.assert_allclose(np.einsum("td,td->t", hat[:, 1], e[:, 0]), 1.0, atol=1e-10)
     np.testing.assert_allclose(np.einsum("td,td->t", hat[:, 1], e[:, 1]), 0.0, atol=1e-10)
+
+
+def test_cylinder_grid_tiles_exactly():
+    """A grid on a curved surface with boundary: its cells are planar and cyclic, every ring of a
+    cell must decide it alike, and the boundary rows must come out open."""
+    m, rows, height = 120, 13, 0.6
+    u, v = np.meshgrid(np.arange(m) * 2 * np.pi / m, np.linspace(-height / 2, height / 2, rows))
+    points = np.stack([np.cos(u.ravel()), np.sin(u.ravel()), v.ravel()], axis=1)
+    rings = lmm.build_rings(points)
+    assert rings.n_boundary == 2 * m and rings.stats()["one_sided_edges"] == 0.0
+    cells = m * (rows - 1) * (2 * np.sin(np.pi / m)) * (height / (rows - 1))
+    assert float(lmm.area(points, rings)) == pytest.approx(cells, rel=1e-9)

@@ -597,6 +597,9 @@ def build_rings(
     tris = _reverse(tris, mask, flip)
     tris = _outward(pts, tris, mask, is_open, labels)
     neighbors, nmask, twin, in_ring, slots = _pattern(tris, mask, n_pts)
+    rows = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
+    ring_graph = sp.coo_matrix((np.ones(rows.size), (rows, neighbors[nmask])), (n_pts, n_pts))
+    n_components = csgraph.connected_components(ring_graph, directed=False)[0]
 
     repairs = (
         tie * REPAIR_TIE
@@ -624,5 +627,5 @@ def build_rings(
         n_points=n_pts,
         dim=dim,
         n_boundary=int(is_open.sum()),
-        n_components=int(labels.max()) + 1,
+        n_components=n_components,
     )

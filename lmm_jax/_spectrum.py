@@ -23,7 +23,7 @@ from ._rings import Rings
 
 __all__ = ["eigs"]
 
-_DENSE_MAX = 2000  # "auto" solves clouds up to this size densely
+_DENSE_MAX = 500  # "auto" solves clouds up to this size densely (sparse wins above, measured)
 
 
 def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
@@ -128,7 +128,7 @@ def eigs(
         symmetrize: ``"select"`` (eq. 25, default: better on non-uniform samplings, as the
             paper reports) or ``"average"`` (eq. 24). See :func:`lmm_jax.stiffness_matrix`.
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
-            below zero) or ``"auto"``: dense up to 2000 points.
+            below zero) or ``"auto"``: dense up to 500 points.
 
     Returns:
         ``(values, vectors)``: ``(k,)`` ascending eigenvalues (the first is ~0 per connected

@@ -120,3 +120,16 @@ def test_cli_demo(capsys):
     assert main(["demo", "--nu", "6"]) == 0
     out = capsys.readouterr().out
     assert "area" in out and "volume" in out and "rings" in out
+
+
+def test_non_orientable_surface_is_flagged():
+    """A Mobius strip has no consistent orientation: some rings must report the conflict."""
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 2 * np.pi, 5000), rng.uniform(-0.25, 0.25, 5000)
+    r = 1 + v * np.cos(u / 2)
+    points = np.stack([r * np.cos(u), r * np.sin(u), v * np.sin(u / 2)], axis=1)
+    rings = lmm.build_rings(points)
+    assert rings.n_components == 1 and rings.n_boundary > 0
+    assert rings.stats()["orientation_conflicts"] > 0
+    orientable = np.stack([np.cos(u), np.sin(u), v], axis=1)  # a cylinder, same parameters
+    assert lmm.build_rings(orientable).stats()["orientation_conflicts"] == 0

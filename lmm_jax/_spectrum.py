@@ -120,11 +120,11 @@ def eigs(
         rings: from :func:`lmm_jax.build_rings`.
         k: number of eigenpairs, ``1 <= k < N``.
         lumped: use the lumped (diagonal) mass matrix; default ``True``, chosen by
-            measurement. ``False`` (the consistent matrix of eq. 15) reproduces the paper's
-            local-mesh row of Fig. 4; the lumped one reaches the paper's mesh-FEM row there,
-            is 7x more accurate on the 64 x 64 flat torus (E_max 0.24% against 1.7%), slightly
-            better on i.i.d. random spheres, and slightly worse on the Neumann hemisphere
-            (0.4% against 0.3%).
+            measurement (``benchmarks/spectrum.py``). ``False`` (the consistent matrix of
+            eq. 15) reproduces the paper's local-mesh row of Fig. 4; the lumped one reaches the
+            paper's mesh-FEM row there, and is also the more accurate on i.i.d. random spheres
+            (E_max 0.0023 against 0.0031 at 16k points), the Neumann hemisphere (0.23% against
+            0.39%) and the 64 x 64 flat torus (0.24% against 1.7%).
         symmetrize: ``"select"`` (eq. 25, default: better on non-uniform samplings, as the
             paper reports) or ``"average"`` (eq. 24). See :func:`lmm_jax.stiffness_matrix`.
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just

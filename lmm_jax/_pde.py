@@ -34,7 +34,7 @@ def poisson(
     f: jax.Array,
     *,
     lumped: bool = False,
-    symmetrize: str = "select",
+    symmetrize: str = "average",
     tol: float = 1e-10,
     maxiter: int | None = None,
 ) -> jax.Array:
@@ -49,7 +49,8 @@ def poisson(
         points: ``(N, n)`` float.
         rings: from :func:`lmm_jax.build_rings`; one connected component.
         f: ``(N,)`` right-hand side at the points.
-        lumped, symmetrize: the mass and stiffness matrices used (see :func:`eigs`).
+        lumped, symmetrize: the mass and stiffness matrices used (consistent mass and eq. 24 by
+            default; see :func:`eigs`).
         tol, maxiter: conjugate-gradient tolerance (relative residual) and iteration cap.
 
     Returns:
@@ -91,7 +92,7 @@ def heat(
     *,
     steps: int = 1,
     lumped: bool = False,
-    symmetrize: str = "select",
+    symmetrize: str = "average",
     tol: float = 1e-10,
     maxiter: int | None = None,
 ) -> jax.Array:

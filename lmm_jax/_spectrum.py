@@ -107,7 +107,7 @@ def eigs(
     k: int,
     *,
     lumped: bool = True,
-    symmetrize: str = "select",
+    symmetrize: str = "average",
     method: str = "auto",
 ) -> tuple[jax.Array, jax.Array]:
     """The ``k`` smallest Laplace-Beltrami eigenpairs, ``S v = lambda M v`` (eq. 26).
@@ -125,8 +125,13 @@ def eigs(
             paper's mesh-FEM row there, and is also the more accurate on i.i.d. random spheres
             (E_max 0.0023 against 0.0031 at 16k points), the Neumann hemisphere (0.23% against
             0.39%) and the 64 x 64 flat torus (0.24% against 1.7%).
-        symmetrize: ``"select"`` (eq. 25, default: better on non-uniform samplings, as the
-            paper reports) or ``"average"`` (eq. 24). See :func:`lmm_jax.stiffness_matrix`.
+        symmetrize: ``"average"`` (eq. 24, default) or ``"select"`` (eq. 25). Chosen by
+            measurement: the paper found eq. 25 better on its non-uniform samplings, but on
+            these rings, which agree with their neighbours almost everywhere, eq. 24 is as good
+            or better: equal on spheres, hemisphere and torus, and on real shapes eigenvalues
+            1..30 within 0.16% (spot) and 7.0% (cheburashka) of linear FEM on their meshes
+            against 0.21% and 11.3%, because eq. 25 drops the coupling of every edge that only
+            one of its end points has in its ring.
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
             below zero) or ``"auto"``: dense up to 500 points.
 

@@ -79,7 +79,7 @@ def test_eigenvectors_m_orthonormal_and_dense_matches_sparse(ellipsoid):
     m = np.asarray(lmm.mass_matrix(points, rings, lumped=True).todense())  # the default
     v = np.asarray(vecs_d)
     np.testing.assert_allclose(v.T @ m @ v, np.eye(10), atol=1e-10)
-    s = np.asarray(lmm.stiffness_matrix(points, rings).todense())
+    s = np.asarray(lmm.stiffness_matrix(points, rings, symmetrize="average").todense())
     np.testing.assert_allclose(s @ v, m @ v * np.asarray(vals_d), atol=1e-8)
     # Same eigenvectors up to the documented sign rule (largest entry positive).
     np.testing.assert_allclose(

@@ -845,6 +845,28 @@ def atomic_write(path: Path, text: str) -> None:
     os.replace(tmp, path)
 
 
+def run_sections(steps) -> list[dict]:
+    """Run ``(key, fn)`` benchmark sections in order; a failing section is reported, not fatal."""
+    sections = []
+    for key, fn in steps:
+        t0 = time.perf_counter()
+        print(f"[{key}] ...", file=sys.stderr, flush=True)
+        try:
+            sec = fn()
+        except Exception as exc:  # noqa: BLE001 - keep the other sections
+            traceback.print_exc()
+            sec = {
+                "key": key,
+                "markdown": f"### {key}\n\nFailed: `{short_error(exc, 400)}`",
+                "raw": None,
+                "error": traceback.format_exc(),
+            }
+        sec["seconds"] = time.perf_counter() - t0
+        print(f"[{key}] done in {sec['seconds']:.1f} s", file=sys.stderr, flush=True)
+        sections.append(sec)
+    return sections
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="skip the 1M-point speed rows")
@@ -865,7 +887,6 @@ def main(argv=None) -> int:
 
     t_start = time.perf_counter()
     info = machine_info()
-    sections = []
     steps = [
         ("sphere_uniform", section_sphere),
         ("flat_torus", section_torus),
@@ -874,22 +895,7 @@ def main(argv=None) -> int:
         ("real_shapes", lambda: section_shapes(args.data)),
         ("speed", lambda: section_speed(args.quick)),
     ]
-    for key, fn in steps:
-        t0 = time.perf_counter()
-        print(f"[{key}] ...", file=sys.stderr, flush=True)
-        try:
-            sec = fn()
-        except Exception as exc:  # noqa: BLE001 - keep the other sections
-            traceback.print_exc()
-            sec = {
-                "key": key,
-                "markdown": f"### {key}\n\nFailed: `{short_error(exc, 400)}`",
-                "raw": None,
-                "error": traceback.format_exc(),
-            }
-        sec["seconds"] = time.perf_counter() - t0
-        print(f"[{key}] done in {sec['seconds']:.1f} s", file=sys.stderr, flush=True)
-        sections.append(sec)
+    sections = run_sections(steps)
     total = time.perf_counter() - t_start
 
     v = info["versions"]

@@ -28,7 +28,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import traceback
 from pathlib import Path
 
 import numpy as np
@@ -1041,7 +1040,6 @@ def main(argv=None) -> int:
     t_start = time.perf_counter()
     info = base.machine_info()
     info["versions"].update(versions())
-    sections = []
     steps = [
         ("fig4_uniform_sphere", lambda: section_fig4(args.quick)),
         ("random_sphere", lambda: section_random(args.quick, args.out)),
@@ -1049,22 +1047,7 @@ def main(argv=None) -> int:
         ("real_shapes", lambda: section_shapes(args.data)),
         ("speed", lambda: section_speed(args.quick)),
     ]
-    for key, fn in steps:
-        t0 = time.perf_counter()
-        print(f"[{key}] ...", file=sys.stderr, flush=True)
-        try:
-            sec = fn()
-        except Exception as exc:  # noqa: BLE001 - keep the other sections
-            traceback.print_exc()
-            sec = {
-                "key": key,
-                "markdown": f"### {key}\n\nFailed: `{short_error(exc, 400)}`",
-                "raw": None,
-                "error": traceback.format_exc(),
-            }
-        sec["seconds"] = time.perf_counter() - t0
-        print(f"[{key}] done in {sec['seconds']:.1f} s", file=sys.stderr, flush=True)
-        sections.append(sec)
+    sections = base.run_sections(steps)
     total = time.perf_counter() - t_start
 
     v = info["versions"]

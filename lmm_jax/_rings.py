@@ -529,8 +529,8 @@ def build_rings(
         raise ValueError("points are collinear: they sample a curve, not a 2-manifold")
 
     # Work in the k-d tree's leaf order: neighbours are then close in memory, which makes the
-    # gathers of the construction several times faster on large clouds. Results are mapped
-    # back at the end; ties are decided by the original indices.
+    # gathers of the construction faster on large clouds (20% at 400k points). Results are
+    # mapped back at the end; ties are decided by the original indices.
     order = cKDTree(pts).indices
     pts = pts[order]
     tree = cKDTree(pts)
@@ -539,12 +539,12 @@ def build_rings(
     scale = np.sqrt(spread[0] / n_pts)
     dup = dist[:, 1] <= 1e-12 * scale
     if dup.any():
-        twins = order[dup]
+        dup_rows = np.zeros(n_pts, bool)
+        dup_rows[order[dup]] = True
         raise ValueError(
             f"points has duplicate (coincident) points: {np.count_nonzero(dup)} points have a "
-            f"twin at distance 0 (first: {_validate._first_bad(np.isin(np.arange(n_pts), twins))}"
-            "); remove them first, e.g. "
-            "points = np.unique(points, axis=0)"
+            f"twin at distance 0 (first: {_validate._first_bad(dup_rows)}); remove them first, "
+            "e.g. points = np.unique(points, axis=0)"
         )
     frames = _pca_frames(pts, idx[:, : kp + 1])
 

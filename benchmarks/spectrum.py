@@ -323,7 +323,7 @@ def section_fig4(quick: bool) -> dict:
         "### 1. Paper Fig. 4: E_max on uniform (geodesic icosahedral) points of the unit sphere",
         "",
         f"`lmm.icosphere(nu)`, nu = {', '.join(map(str, nus))}; `lmm.eigs(points, rings, "
-        f'{SPHERE_K}, lumped=...)` (symmetrize="select", method="auto": {auto_text()}). '
+        f'{SPHERE_K}, lumped=...)` (default symmetrize="average", method="auto": {auto_text()}). '
         "E_max,n = max over the 2n+1 eigenvalues of index "
         "n^2 .. (n+1)^2 - 1 of |lambda_i / (n(n+1)) - 1|. robust_laplacian: "
         f"`{RL_CALL}`; libigl: `-igl.cotmatrix(V, F)` with `igl.massmatrix(V, F, type)` on the "
@@ -373,8 +373,8 @@ def section_fig4(quick: bool) -> dict:
 
 
 RANDOM_METHODS = (
-    ("ours", "ours, defaults (lumped, select)", {}),
-    ("ours_average", 'ours, `symmetrize="average"`', {"symmetrize": "average"}),
+    ("ours", "ours, defaults (lumped, eq. 24)", {}),
+    ("ours_select", 'ours, `symmetrize="select"` (eq. 25)', {"symmetrize": "select"}),
     ("ours_consistent", "ours, `lumped=False`", {"lumped": False}),
 )
 
@@ -425,7 +425,7 @@ def section_random(quick: bool, out_dir: Path) -> dict:
     rl_low = f"{min(rl1):.3f} to {max(rl1):.3f}" if rl1 else "not available"
     sel_avg = []
     for r in raw:
-        a, b = r["vals"]["ours"], r["vals"]["ours_average"]
+        a, b = r["vals"]["ours"], r["vals"]["ours_select"]
         if not (isinstance(a, str) or isinstance(b, str)):
             d = np.max(np.abs(np.asarray(a[1:]) / np.asarray(b[1:]) - 1.0))
             sel_avg.append(f"N={r['n']}: {d:.1e} ({r['rings']['one_sided_edges'] * 100:.2f}%)")
@@ -479,8 +479,8 @@ def plot_random(raw: list, out_dir: Path) -> str:
     except ImportError as exc:
         return f"No plot: matplotlib is not available ({exc})."
     styles = {
-        "ours": ("ours (lumped, select)", "o-"),
-        "ours_average": ('ours, symmetrize="average"', "s--"),
+        "ours": ("ours (defaults)", "o-"),
+        "ours_select": ('ours, symmetrize="average"', "s--"),
         "ours_consistent": ("ours, lumped=False", "^:"),
         "rl": ("robust_laplacian", "D-"),
     }
@@ -515,12 +515,12 @@ def plot_random(raw: list, out_dir: Path) -> str:
 OURS_VARIANTS = (
     ("ours_lumped", {"lumped": True}),
     ("ours_consistent", {"lumped": False}),
-    ("ours_average", {"symmetrize": "average"}),
+    ("ours_select", {"symmetrize": "select"}),
 )
 OURS_LABELS = {
-    "ours_lumped": 'ours, defaults (`lumped=True`, `symmetrize="select"`)',
+    "ours_lumped": 'ours, defaults (`lumped=True`, `symmetrize="average"`)',
     "ours_consistent": "ours, `lumped=False`",
-    "ours_average": 'ours, `symmetrize="average"` (eq. 24)',
+    "ours_select": 'ours, `symmetrize="select"` (eq. 25)',
 }
 
 
@@ -699,7 +699,7 @@ def section_shapes(data_dir: Path) -> dict:
             continue
         parts = [
             f"{label} {(r['vals'][key][1] / ref[1] - 1) * 100:+.1f}%"
-            for key, label in (("ours_lumped", "select"), ("ours_average", "average"), ("rl", "RL"))
+            for key, label in (("ours_lumped", "average"), ("ours_select", "select"), ("rl", "RL"))
             if not isinstance(r["vals"][key], str)
         ]
         lam1.append(f"{r['name']}: " + ", ".join(parts))
@@ -726,9 +726,10 @@ def section_shapes(data_dir: Path) -> dict:
         "",
         md_table(["shape", "method"] + [f"lambda_{i}" for i in range(1, 9)], first_rows),
         "",
-        "lambda_1 against libigl FEM (barycentric): " + "; ".join(lam1) + ". Eq. (25), our "
-        'default `symmetrize="select"`, couples two points only when each is in the '
-        "other's ring (its rule (a)), so the one-sided ring edges get no stiffness at all; eq. "
+        "lambda_1 against libigl FEM (barycentric): " + "; ".join(lam1) + ". Eq. (25), "
+        '`symmetrize="select"` (the paper\'s choice; our default is eq. 24), couples two '
+        "points only when each is in the other's ring (its rule (a)), so the one-sided ring "
+        "edges get no stiffness at all; eq. "
         "(24) keeps them at half weight. Where one-sided edges gather along a curve, "
         '`"select"` weakens the coupling across it and lowers the low eigenvalues. Errors '
         "are matched by index, so a mode that one method misses or adds near a close FEM pair "
@@ -960,7 +961,7 @@ def section_speed(quick: bool) -> dict:
         "",
         f"`lmm.random_sphere({n}, seed={RANDOM_SEED})`, float64. Ours: "
         f"`rings = lmm.build_rings(points); vals, vecs = lmm.eigs(points, rings, {SPEED_K})` "
-        '(defaults: lumped, select, method="auto" = sparse here) with '
+        '(defaults: lumped, eq. 24, method="auto" = sparse here) with '
         f"`jax.block_until_ready`. Theirs: `{RL_CALL}`, then `{EIGSH_CALL}` with k = "
         f"{SPEED_K} and eigenvectors (the shift rule lmm.eigs uses, so both ARPACK runs start "
         "from the same kind of shift). Each library runs in its own fresh subprocess and calls "

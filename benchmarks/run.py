@@ -667,21 +667,24 @@ def worker(kind: str, points_file: str, repeat: int) -> dict:
     }
 
 
-def run_worker(kind: str, points_file: str, repeat: int, timeout: float) -> dict:
+def run_worker(
+    kind: str, points_file: str, repeat: int, timeout: float, *, script=None, extra=()
+) -> dict:
     """Run :func:`worker` in a fresh process and return its JSON.
 
     ``ru_maxrss`` survives ``exec``: a child that this (large) process forks or vforks and
     that then execs Python starts with this process's peak RSS as its own. So the worker is
     started by ``/bin/sh``, which forks a fresh child for it (``cmd; exit $?`` keeps dash and
     bash from exec'ing the command in place), and its ``ru_maxrss`` counts only itself.
+    ``script`` and ``extra`` let another benchmark script reuse this for its own workers.
     """
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind]
-    cmd += ["--points", points_file, "--repeat", str(repeat)]
-    script = " ".join(shlex.quote(c) for c in cmd) + "; exit $?"
+    cmd = [sys.executable, str(Path(script or __file__).resolve()), "--worker", kind]
+    cmd += ["--points", points_file, "--repeat", str(repeat), *extra]
+    line = " ".join(shlex.quote(c) for c in cmd) + "; exit $?"
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(
-            ["/bin/sh", "-c", script], capture_output=True, text=True, timeout=timeout, cwd=REPO
+            ["/bin/sh", "-c", line], capture_output=True, text=True, timeout=timeout, cwd=REPO
         )
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}

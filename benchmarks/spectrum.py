@@ -23,8 +23,6 @@ import importlib
 import importlib.util
 import json
 import os
-import shlex
-import subprocess
 import sys
 import tempfile
 import time
@@ -847,23 +845,8 @@ def worker(kind: str, points_file: str, k: int, repeat: int) -> dict:
 
 def run_worker(kind: str, points_file: str, k: int, repeat: int, timeout: float) -> dict:
     """:func:`worker` in a fresh process started by ``/bin/sh`` (see ``run.run_worker``)."""
-    cmd = [sys.executable, str(Path(__file__).resolve()), "--worker", kind]
-    cmd += ["--points", points_file, "--k", str(k), "--repeat", str(repeat)]
-    script = " ".join(shlex.quote(c) for c in cmd) + "; exit $?"
-    t0 = time.perf_counter()
-    try:
-        proc = subprocess.run(
-            ["/bin/sh", "-c", script], capture_output=True, text=True, timeout=timeout, cwd=REPO
-        )
-    except subprocess.TimeoutExpired:
-        return {"error": f"timed out after {timeout:.0f} s"}
-    wall = time.perf_counter() - t0
-    if proc.returncode != 0:
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-3:]
-        return {"error": f"worker exit {proc.returncode}: " + " / ".join(tail)}
-    out = json.loads(proc.stdout.strip().splitlines()[-1])
-    out["process_wall_s"] = wall
-    return out
+    extra = ["--k", str(k)]
+    return base.run_worker(kind, points_file, repeat, timeout, script=__file__, extra=extra)
 
 
 def section_speed(quick: bool) -> dict:

@@ -64,7 +64,11 @@ REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out o
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
 _TIE_TOL = 1e-9  # relative tolerance of the incircle test that counts as a tie
-_RAY_TOL = 1e-2  # neighbours whose angles differ by less are on one ray from the centre
+# Neighbours whose directions from the centre differ by less are treated as one ray (only the
+# nearest can connect). Rounding alone would need 1e-9; 0.01 rad also keeps out of the rings the
+# slivers with a near-zero angle at the centre, e.g. along the tilted boundary row of a cylinder
+# grid, whose points invert onto a line and would otherwise all tie.
+_RAY_TOL = 1e-2
 # An angular gap within this of pi is open. Not just rounding: on a curved surface the PCA
 # plane of a boundary point tilts towards the interior, which turns the straight angle between
 # its two boundary neighbours into a sliver of nearly pi (a cylinder grid gained 7% area).

@@ -60,7 +60,26 @@ def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
     return vals.astype(dtype), vecs.astype(dtype)
 
 
+def _jax_dense(s: RingMatrix, m: RingMatrix, k: int):
+    """The k smallest eigenpairs by a dense generalized ``eigh`` in JAX (no host round trip)."""
+    a = s.todense()
+    if m.offdiag is None:  # lumped: M^(-1/2) S M^(-1/2)
+        scale = 1.0 / jnp.sqrt(m.diagonal)
+        vals, w = jnp.linalg.eigh(scale[:, None] * a * scale[None, :])
+        vecs = scale[:, None] * w[:, :k]
+    else:  # consistent: L^-1 S L^-T with M = L L^T
+        chol = jnp.linalg.cholesky(m.todense())
+        half = jax.scipy.linalg.solve_triangular(chol, a, lower=True)
+        c = jax.scipy.linalg.solve_triangular(chol, half.T, lower=True)
+        vals, w = jnp.linalg.eigh(0.5 * (c + c.T))
+        vecs = jax.scipy.linalg.solve_triangular(chol.T, w[:, :k], lower=False)
+    big = jnp.take_along_axis(vecs, jnp.argmax(jnp.abs(vecs), axis=0)[None], axis=0)
+    return vals[:k], vecs * jnp.where(big < 0, -1.0, 1.0)
+
+
 def _solve(s: RingMatrix, m: RingMatrix, k: int, method: str):
+    if method == "jax-dense":
+        return _jax_dense(s, m, k)
     args = (s.diagonal, s.offdiag, m.diagonal, m.offdiag, s.columns)
     if m.offdiag is None:
         args = args[:3] + (jnp.zeros((), s.diagonal.dtype),) + args[4:]
@@ -133,7 +152,11 @@ def eigs(
             against 0.21% and 11.3%, because eq. 25 drops the coupling of every edge that only
             one of its end points has in its ring.
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
-            below zero) or ``"auto"``: dense up to 500 points.
+            below zero), ``"jax-dense"`` (a dense generalized ``eigh`` in JAX: no host round
+            trip, so it also runs under ``jax.vmap`` and on accelerators; O(N^3), for small
+            clouds) or ``"auto"``: SciPy dense up to 500 points, sparse above. ``auto`` never
+            picks ``jax-dense``: on the CPU it is slower than SciPy's subset solver, and no
+            accelerator has been measured yet.
 
     Returns:
         ``(values, vectors)``: ``(k,)`` ascending eigenvalues (the first is ~0 per connected
@@ -158,8 +181,8 @@ def eigs(
     """
     points = _validate.kernel_points(points, rings)
     k = _validate.integer("k", k, 1, rings.n_points - 1)
-    if method not in ("auto", "dense", "sparse"):
-        raise ValueError(f"method must be 'auto', 'dense' or 'sparse', got {method!r}")
+    if method not in ("auto", "dense", "sparse", "jax-dense"):
+        raise ValueError(f"method must be 'auto', 'dense', 'sparse' or 'jax-dense', got {method!r}")
     if method == "auto":
         method = "dense" if rings.n_points <= _DENSE_MAX else "sparse"
     if method == "sparse" and k >= rings.n_points - 1:

@@ -206,3 +206,21 @@ def test_solver_failures_are_clear(ellipsoid, monkeypatch):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         lmm.eigs(points, rings, 5, method="dense")  # unaffected, and no warning
+
+
+@pytest.mark.parametrize("lumped", [True, False])
+def test_jax_dense_solver_matches_and_vmaps(ellipsoid, lumped):
+    points, rings = ellipsoid
+    ref, ref_vecs = lmm.eigs(points, rings, 8, lumped=lumped, method="dense")
+    vals, vecs = lmm.eigs(points, rings, 8, lumped=lumped, method="jax-dense")
+    np.testing.assert_allclose(np.asarray(vals), np.asarray(ref), rtol=1e-9, atol=1e-9)
+    # Same sign rule, so simple eigenvectors agree entry by entry.
+    np.testing.assert_allclose(np.asarray(vecs)[:, 5], np.asarray(ref_vecs)[:, 5], atol=1e-8)
+    grad = jax.grad(lambda p: lmm.eigs(p, rings, 8, lumped=lumped, method="jax-dense")[0][5])
+    grad_ref = jax.grad(lambda p: lmm.eigs(p, rings, 8, lumped=lumped, method="dense")[0][5])
+    x = jnp.asarray(points)
+    np.testing.assert_allclose(np.asarray(grad(x)), np.asarray(grad_ref(x)), atol=1e-9)
+    # No host round trip: it batches under vmap (eigenvalues scale as 1/c^2).
+    batch = jnp.stack([x, 2.0 * x])
+    both = jax.vmap(lambda p: lmm.eigs(p, rings, 4, lumped=lumped, method="jax-dense")[0])(batch)
+    np.testing.assert_allclose(np.asarray(both[1]), np.asarray(both[0]) / 4, rtol=1e-8, atol=1e-9)

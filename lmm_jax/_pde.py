@@ -21,11 +21,15 @@ from ._rings import Rings
 __all__ = ["poisson", "heat"]
 
 
-def _check_solver(tol: float, maxiter: int | None) -> None:
+def _check_solver(tol: float | None, maxiter: int | None, dtype) -> float:
+    """Validate the CG settings; ``tol=None`` is 1e-10 in float64 and 1e-5 in float32."""
+    if tol is None:
+        tol = 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-5
     if not 0 < tol < 1:
         raise ValueError(f"tol must be in (0, 1), got {tol}")
     if maxiter is not None:
         _validate.integer("maxiter", maxiter, 1, 10**9)
+    return float(tol)
 
 
 def poisson(
@@ -35,7 +39,7 @@ def poisson(
     *,
     lumped: bool = False,
     symmetrize: str = "average",
-    tol: float = 1e-10,
+    tol: float | None = None,
     maxiter: int | None = None,
 ) -> jax.Array:
     """Solve ``-Delta u = f`` weakly: ``S u = M f`` with zero-mean ``u``.
@@ -51,7 +55,8 @@ def poisson(
         f: ``(N,)`` right-hand side at the points.
         lumped, symmetrize: the mass and stiffness matrices used (consistent mass and eq. 24 by
             default; see :func:`eigs`).
-        tol, maxiter: conjugate-gradient tolerance (relative residual) and iteration cap.
+        tol, maxiter: conjugate-gradient tolerance (relative residual; default 1e-10 in
+            float64, 1e-5 in float32) and iteration cap.
 
     Returns:
         ``(N,)`` solution; differentiable in ``points`` and ``f`` (implicitly).
@@ -60,7 +65,7 @@ def poisson(
     f = _validate.point_field("f", f, rings.n_points, points.dtype)
     if f.ndim != 1:
         raise ValueError(f"f must have shape ({rings.n_points},), got {f.shape}")
-    _check_solver(tol, maxiter)
+    tol = _check_solver(tol, maxiter, points.dtype)
     if rings.n_components > 1:
         raise ValueError(
             f"poisson needs a connected cloud, but the rings form {rings.n_components} "
@@ -93,7 +98,7 @@ def heat(
     steps: int = 1,
     lumped: bool = False,
     symmetrize: str = "average",
-    tol: float = 1e-10,
+    tol: float | None = None,
     maxiter: int | None = None,
 ) -> jax.Array:
     """Heat flow ``du/dt = Delta u`` by implicit Euler: ``(M + dt S) u_{n+1} = M u_n``.
@@ -115,7 +120,7 @@ def heat(
     if u0.ndim != 1:
         raise ValueError(f"u0 must have shape ({rings.n_points},), got {u0.shape}")
     steps = _validate.integer("steps", steps, 1, 10**6)
-    _check_solver(tol, maxiter)
+    tol = _check_solver(tol, maxiter, points.dtype)
     if not isinstance(t, jax.core.Tracer) and not float(t) > 0:
         raise ValueError(f"t must be positive, got {t}")
     return _heat(

@@ -94,3 +94,9 @@ def test_float32(reference):
     assert a.dtype == np.float32
     assert float(a) == pytest.approx(area, rel=1e-5)
     assert float(lmm.volume(p32, rings)) == pytest.approx(volume, rel=1e-5)
+    values, vectors = lmm.eigs(p32, rings, 4)
+    assert values.dtype == vectors.dtype == np.float32
+    base = np.asarray(lmm.eigs(points, lmm.build_rings(points), 4)[0])
+    np.testing.assert_allclose(np.asarray(values)[1:], base[1:], rtol=1e-4)
+    u = lmm.poisson(p32, rings, p32[:, 0])  # float32 default tolerance converges
+    assert u.dtype == np.float32 and bool(np.isfinite(np.asarray(u)).all())

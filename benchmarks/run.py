@@ -75,21 +75,20 @@ def rel(value: float, truth: float) -> float:
     return (value - truth) / truth
 
 
-def pct(x, digits: int = 3) -> str:
-    """``|x|`` as a percentage, the paper's convention; strings pass through."""
+def fmt(x, render) -> str:
+    """A table cell: ``-`` for missing, strings (error notes) as they are, else ``render(x)``."""
     if x is None:
         return "-"
-    if isinstance(x, str):
-        return x
-    return f"{abs(x) * 100:.{digits}f}%"
+    return x if isinstance(x, str) else render(x)
+
+
+def pct(x, digits: int = 3) -> str:
+    """``|x|`` as a percentage, the paper's convention; strings pass through."""
+    return fmt(x, lambda v: f"{abs(v) * 100:.{digits}f}%")
 
 
 def num(x, digits: int = 4) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, str):
-        return x
-    return f"{x:.{digits}f}"
+    return fmt(x, lambda v: f"{v:.{digits}f}")
 
 
 def short_error(exc: BaseException, limit: int = 600) -> str:
@@ -491,11 +490,16 @@ def section_rl_diagnosis() -> dict:
     return {"key": "rl_diagnosis", "markdown": "\n".join(text), "raw": raw}
 
 
+def missing_data(key: str, head: str, data_dir: Path) -> dict:
+    """The section that stands in for one needing ``../shared/data`` when it is absent."""
+    note = f"Skipped: the data folder `{data_dir}` does not exist (it is not in the repo)."
+    return {"key": key, "markdown": f"{head}\n\n{note}", "raw": None, "skipped": note}
+
+
 def section_shapes(data_dir: Path) -> dict:
     head = "### 4. Real shapes (reference: the mesh's own area and volume)"
     if not data_dir.is_dir():
-        note = f"Skipped: the data folder `{data_dir}` does not exist (it is not in the repo)."
-        return {"key": "real_shapes", "markdown": f"{head}\n\n{note}", "raw": None, "skipped": note}
+        return missing_data("real_shapes", head, data_dir)
     raw, area_rows, vol_rows = [], [], []
     notes = Footnotes()
     for name in SHAPES:
@@ -870,6 +874,19 @@ def run_sections(steps) -> list[dict]:
     return sections
 
 
+def write_report(out: Path, stem: str, header: list[str], sections: list[dict], meta: dict):
+    """Print the markdown report; write it and the raw numbers to ``out/stem.{md,json}``."""
+    md = "\n\n".join(["\n".join(header)] + [s["markdown"] for s in sections]) + "\n"
+    print(md)
+    out.mkdir(parents=True, exist_ok=True)
+    atomic_write(out / f"{stem}.md", md)
+    raw = {s["key"]: {k: s[k] for k in s if k not in ("key", "markdown")} for s in sections}
+    atomic_write(
+        out / f"{stem}.json", json.dumps({**meta, "sections": raw}, indent=1, default=str) + "\n"
+    )
+    print(f"wrote {out / (stem + '.md')} and {out / (stem + '.json')}", file=sys.stderr)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="skip the 1M-point speed rows")
@@ -916,23 +933,9 @@ def main(argv=None) -> int:
         + ", ".join(f"{k} {val}" for k, val in v.items())
         + f"; lmm_jax git {info['git_commit']}.",
     ]
-    md = "\n\n".join(["\n".join(header)] + [s["markdown"] for s in sections]) + "\n"
-    print(md)
-
-    args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write(args.out / "issue2.md", md)
-    payload = {
-        "command": " ".join(["python", "benchmarks/run.py"] + (["--quick"] if args.quick else [])),
-        "quick": args.quick,
-        "total_seconds": total,
-        "machine": info,
-        "robust_laplacian_call": RL_CALL,
-        "sections": {
-            s["key"]: {k: s[k] for k in s if k not in ("key", "markdown")} for s in sections
-        },
-    }
-    atomic_write(args.out / "issue2.json", json.dumps(payload, indent=1, default=str) + "\n")
-    print(f"wrote {args.out / 'issue2.md'} and {args.out / 'issue2.json'}", file=sys.stderr)
+    command = " ".join(["python", "benchmarks/run.py"] + (["--quick"] if args.quick else []))
+    meta = {"command": command, "quick": args.quick, "total_seconds": total, "machine": info}
+    write_report(args.out, "issue2", header, sections, {**meta, "robust_laplacian_call": RL_CALL})
     return 0
 
 

@@ -91,20 +91,12 @@ def e_max(vals, n: int) -> float:
     return float(np.max(np.abs(v / (n * (n + 1)) - 1.0)))
 
 
-def fmt_e(x, digits: int = 4) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, str):
-        return x
-    return f"{x:.{digits}f}"
+fmt_e = base.num
 
 
 def fmt_pct(x, digits: int = 2) -> str:
-    if x is None:
-        return "-"
-    if isinstance(x, str):
-        return x
-    return f"{x * 100:.{digits}f}%"
+    """Signed percentage (unlike ``run.pct``, which prints the paper's absolute errors)."""
+    return base.fmt(x, lambda v: f"{v * 100:.{digits}f}%")
 
 
 def slope(ns, errs) -> float | None:
@@ -618,8 +610,7 @@ def section_shapes(data_dir: Path) -> dict:
 
     head = "### 4. Real shapes: eigenvalues 1..30 against linear FEM on the shape's own mesh"
     if not data_dir.is_dir():
-        note = f"Skipped: the data folder `{data_dir}` does not exist (it is not in the repo)."
-        return {"key": "real_shapes", "markdown": f"{head}\n\n{note}", "raw": None, "skipped": note}
+        return base.missing_data("real_shapes", head, data_dir)
     raw, rows, ref_rows, first_rows = [], [], [], []
     notes = Footnotes()
     tested = tuple(OURS_LABELS.items()) + (("rl", "robust_laplacian (points only)"),)
@@ -1051,24 +1042,9 @@ def main(argv=None) -> int:
         "",
         "Section times: " + ", ".join(f"{s['key']} {s['seconds']:.0f} s" for s in sections) + ".",
     ]
-    md = "\n\n".join(["\n".join(header)] + [s["markdown"] for s in sections]) + "\n"
-    print(md)
-
-    args.out.mkdir(parents=True, exist_ok=True)
-    atomic_write(args.out / "issue3.md", md)
-    payload = {
-        "command": cmd,
-        "quick": args.quick,
-        "total_seconds": total,
-        "machine": info,
-        "robust_laplacian_call": RL_CALL,
-        "reference_eigensolver": EIGSH_CALL,
-        "sections": {
-            s["key"]: {k: s[k] for k in s if k not in ("key", "markdown")} for s in sections
-        },
-    }
-    atomic_write(args.out / "issue3.json", json.dumps(payload, indent=1, default=str) + "\n")
-    print(f"wrote {args.out / 'issue3.md'} and {args.out / 'issue3.json'}", file=sys.stderr)
+    meta = {"command": cmd, "quick": args.quick, "total_seconds": total, "machine": info}
+    meta |= {"robust_laplacian_call": RL_CALL, "reference_eigensolver": EIGSH_CALL}
+    base.write_report(args.out, "issue3", header, sections, meta)
     return 0
 
 

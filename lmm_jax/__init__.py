@@ -12,6 +12,7 @@ from ._examples import (
     random_ellipsoid,
     random_hemisphere,
     random_sphere,
+    spot,
 )
 from ._geometry import TriangleGeometry, triangle_geometry
 from ._integrals import area, integrate, pca_normals, volume
@@ -59,4 +60,5 @@ __all__ = [
     "random_hemisphere",
     "planar_grid",
     "embed",
+    "spot",
 ]

@@ -143,3 +143,22 @@ def embed(points: np.ndarray, dim: int, *, seed: int | None = 0, shift: float = 
     padded = np.zeros((points.shape[0], dim))
     padded[:, : points.shape[1]] = points
     return padded @ q.T + shift * rng.standard_normal(dim)
+
+
+def spot(*, return_faces: bool = False):
+    """Keenan Crane's "spot" cow (CC0), shipped with the package: its 2930 mesh vertices as a
+    float64 ``(2930, 3)`` cloud, a closed genus-0 surface.
+
+    With ``return_faces=True`` returns ``(points, faces, mesh_area, mesh_volume)``: the int64
+    ``(5856, 3)`` outward-oriented triangles and the mesh's own area and volume (a reference for
+    comparison, not exact values of the smooth shape).
+    """
+    from importlib.resources import files
+
+    with np.load(files("lmm_jax") / "data" / "spot.npz") as data:
+        points = np.asarray(data["points"], dtype=np.float64)
+        if not return_faces:
+            return points
+        return points, data["faces"].astype(np.int64), float(data["mesh_area"]), float(
+            data["mesh_volume"]
+        )

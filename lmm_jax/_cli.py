@@ -1,62 +1,601 @@
-"""The ``lmm-jax`` command."""
+"""The ``lmm-jax`` command: a built-in demo, and ring statistics, spectra and geodesic
+distances of point clouds read from files.
+
+Results go to stdout; progress lines (with timings) and warnings go to stderr, so the output can
+be piped. Bad input (a missing or unreadable file, an unknown format, an option out of range,
+anything the library rejects with ``ValueError``/``TypeError``) prints ``lmm-jax: error: ...``
+and exits with status 2; a computation that fails (``RuntimeError``, e.g. an eigensolver that
+did not converge) exits with 1.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import math
 import sys
+import time
+import warnings
+from collections.abc import Callable, Iterator
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+if TYPE_CHECKING:  # only for annotations: importing lmm_jax (and JAX) is slow, see main()
+    from ._rings import Rings
 
-def _demo(args: argparse.Namespace) -> int:
-    import jax
+_LABEL = 16  # width of the label column of the printed reports
 
-    jax.config.update("jax_enable_x64", True)
+
+# --------------------------------------------------------------------------------------------
+# Progress and output helpers
+
+
+class _Progress:
+    """Progress lines on stderr: ``lmm-jax: building rings ... 362 points, 0.12 s``."""
+
+    def __init__(self, quiet: bool) -> None:
+        self.quiet = quiet
+        self.open_line = False  # a step has printed its label and not yet its timing
+
+    @contextlib.contextmanager
+    def step(self, label: str) -> Iterator[dict[str, str]]:
+        """Time the enclosed block; a ``note`` set in the yielded dict is printed with it."""
+        info: dict[str, str] = {}
+        if not self.quiet:
+            print(f"lmm-jax: {label} ...", end="", file=sys.stderr, flush=True)
+            self.open_line = True
+        start = time.perf_counter()
+        try:
+            yield info
+        except BaseException:
+            self.end_line(" failed")
+            raise
+        note = info.get("note")
+        self.end_line(f" {note + ', ' if note else ''}{time.perf_counter() - start:.2f} s")
+
+    def end_line(self, text: str = "") -> None:
+        """Finish a step's line (before a warning, an error or the step's timing)."""
+        if self.open_line:
+            print(text, file=sys.stderr, flush=True)
+            self.open_line = False
+
+    def say(self, text: str) -> None:
+        if not self.quiet:
+            self.end_line()
+            print(f"lmm-jax: {text}", file=sys.stderr, flush=True)
+
+
+def _row(label: str, text: str) -> None:
+    print(f"{label:{_LABEL - 1}s} {text}")
+
+
+def _check_out(path: str | None, allowed: tuple[str, ...], option: str) -> None:
+    """Reject an output file the command could not write, before any long computation."""
+    if path is None:
+        return
+    suffix = Path(path).suffix.lower()
+    if suffix not in allowed:
+        raise ValueError(
+            f"{option} {path}: unknown output format {suffix or '(no extension)'!r}; use "
+            + " or ".join(allowed)
+        )
+    parent = Path(path).parent
+    if not parent.is_dir():
+        raise FileNotFoundError(f"{option} {path}: directory {parent} does not exist")
+
+
+def _check_plot(path: str | None) -> None:
+    """Check matplotlib is there and knows the picture's format, before computing anything."""
+    if path is None:
+        return
+    try:
+        from matplotlib.backend_bases import FigureCanvasBase
+    except ImportError as err:
+        raise ImportError(
+            'plotting needs the optional dependency matplotlib: pip install "lmm-jax[plot]"'
+        ) from err
+    _check_out(
+        path, tuple("." + ext for ext in FigureCanvasBase.get_supported_filetypes()), "--plot"
+    )
+
+
+def _write_table(path: str, header: str, index: np.ndarray, values: np.ndarray) -> None:
+    """A two-column CSV ``index,value``: integers, then floats to full double precision."""
+    table = np.column_stack([index, values])
+    np.savetxt(path, table, fmt=["%d", "%.17g"], delimiter=",", header=header, comments="")
+
+
+# --------------------------------------------------------------------------------------------
+# Plots (matplotlib is imported only here: it is optional and slow to import)
+
+
+def _plot_fields(
+    path: str,
+    points: np.ndarray,
+    panels: list[tuple[str, np.ndarray, str]],
+    title: str,
+    marks: np.ndarray | None = None,
+) -> None:
+    """Scatter the points, one panel per field, coloured by its values.
+
+    Args:
+        path: the picture; its format follows the extension.
+        points: ``(N, n)``. In R^2 the panels are flat, in R^3 3-D; beyond R^3 the points are
+            shown on their first three principal axes (a projection, said in the title).
+        panels: ``(title, values (N,), kind)``; kind ``"signed"`` (a diverging map centred on
+            zero, for eigenfunctions) or ``"positive"`` (for distances). Non-finite values
+            (unreachable points) are drawn in grey.
+        title: the figure's title.
+        marks: indices of points to mark (distance sources).
+    """
+    from matplotlib.figure import Figure
+
+    pts = np.asarray(points, dtype=np.float64)
+    n_pts, dim = pts.shape
+    if dim > 3:
+        centred = pts - pts.mean(axis=0)
+        axes3 = np.linalg.svd(centred, full_matrices=False)[2][:3]
+        pts = centred @ axes3.T
+        title += f" (R^{dim} shown on its first 3 principal axes)"
+    flat = pts.shape[1] == 2
+    cols = min(3, len(panels))
+    rows = math.ceil(len(panels) / cols)
+    fig = Figure(figsize=(4.2 * cols, 4.0 * rows + 0.4))
+    fig.suptitle(title)
+    size = float(np.clip(3000.0 / n_pts, 0.3, 20.0))  # dots shrink as the cloud grows
+    for slot, (name, values, kind) in enumerate(panels):
+        ax = fig.add_subplot(rows, cols, slot + 1, **({} if flat else {"projection": "3d"}))
+        values = np.asarray(values, dtype=np.float64)
+        good = np.isfinite(values)
+        if kind == "signed":
+            top = float(np.abs(values[good]).max()) if good.any() else 1.0
+            style = {"cmap": "RdBu_r", "vmin": -top, "vmax": top}
+        else:
+            style = {"cmap": "viridis"}
+        coords = pts.T
+        if (~good).any():
+            ax.scatter(*coords[:, ~good], c="lightgrey", s=size, linewidths=0)
+        art = ax.scatter(*coords[:, good], c=values[good], s=size, linewidths=0, **style)
+        if marks is not None and len(marks):
+            ax.scatter(*coords[:, marks], c="red", s=40, marker="*", linewidths=0)
+        fig.colorbar(art, ax=ax, shrink=0.7)
+        ax.set_title(name)
+        if flat:
+            ax.set_aspect("equal")
+        else:
+            ax.set_box_aspect(tuple(np.ptp(pts, axis=0) + 1e-12), zoom=1.3)
+            ax.set_axis_off()
+    fig.savefig(path, dpi=100)
+
+
+# --------------------------------------------------------------------------------------------
+# Shared steps
+
+
+def _dtype(args: argparse.Namespace) -> type:
+    return np.float64 if args.x64 else np.float32
+
+
+def _build(points: np.ndarray, args: argparse.Namespace, progress: _Progress) -> Rings:
     import lmm_jax as lmm
 
-    print(f"lmm-jax {lmm.__version__} demo: the paper's geodesic sphere (nu={args.nu})")
-    points = lmm.icosphere(args.nu)
-    rings = lmm.build_rings(points)
-    exact_a, exact_v = 4 * np.pi, 4 * np.pi / 3
-    rows = [
-        ("area", float(lmm.area(points, rings)), exact_a),
-        ("volume", float(lmm.volume(points, rings)), exact_v),
-        ("volume, eq. 20", float(lmm.volume(points, rings, method="pca")), exact_v),
+    n_pts = points.shape[0]
+    k = args.neighbors
+    # Checked here as well as in build_rings so that the message names the option.
+    if k is not None and not 3 <= k <= n_pts - 1:
+        raise ValueError(
+            f"--neighbors {k} is out of range: it must be in [3, N - 1] = [3, {n_pts - 1}] "
+            f"for this cloud of N = {n_pts} points"
+        )
+    with progress.step("building rings" + (f" with K = {k}" if k else " (adaptive K)")) as step:
+        rings = lmm.build_rings(points, k)
+        stats = rings.stats()
+        step["note"] = f"K {stats['k_min']}..{stats['k_max']}, {stats['boundary']} open"
+    return rings
+
+
+def _load(
+    args: argparse.Namespace,
+    progress: _Progress,
+    check: Callable[[int], None] | None = None,
+) -> tuple[np.ndarray, Rings]:
+    """Read the file named on the command line and build its rings.
+
+    ``check(N)`` validates options that depend on the number of points, before the rings are
+    built, so that a bad option fails fast.
+    """
+    from ._io import read_points
+
+    with progress.step(f"reading {args.file}") as step:
+        points = read_points(args.file)
+        step["note"] = f"{points.shape[0]} points in R^{points.shape[1]}"
+    if args.columns is not None:
+        bad = [c for c in args.columns if not -points.shape[1] <= c < points.shape[1]]
+        if bad:
+            raise ValueError(
+                f"--columns {bad[0]} is out of range: {args.file} has {points.shape[1]} columns"
+            )
+        points = points[:, args.columns]
+    points = np.ascontiguousarray(points, dtype=_dtype(args))
+    if check is not None:
+        check(points.shape[0])
+    return points, _build(points, args, progress)
+
+
+def _check_count(count: int, n_pts: int) -> None:
+    if not 1 <= count <= n_pts - 1:
+        raise ValueError(
+            f"-k {count} is out of range: the number of eigenpairs must be in [1, N - 1] = "
+            f"[1, {n_pts - 1}] for this cloud of N = {n_pts} points"
+        )
+
+
+def _eigs(
+    points: np.ndarray, rings: Rings, count: int, progress: _Progress, **options: Any
+) -> tuple[np.ndarray, np.ndarray]:
+    import lmm_jax as lmm
+
+    _check_count(count, points.shape[0])
+    with progress.step(f"solving for {count} eigenpairs"):
+        values, vectors = lmm.eigs(points, rings, count, **options)
+        values, vectors = np.asarray(values), np.asarray(vectors)  # waits for the solve
+    return values, vectors
+
+
+def _eigen_panels(values: np.ndarray, vectors: np.ndarray) -> list[tuple[str, np.ndarray, str]]:
+    """Up to six eigenfunctions, from the first non-constant one (index 1) when there is one."""
+    first = 1 if len(values) > 1 else 0
+    return [
+        (f"eigenfunction {i}, lambda = {values[i]:.4g}", vectors[:, i], "signed")
+        for i in range(first, min(len(values), first + 6))
     ]
+
+
+# --------------------------------------------------------------------------------------------
+# Subcommands
+
+
+def _demo(args: argparse.Namespace, progress: _Progress) -> int:
+    import jax
+
+    import lmm_jax as lmm
+
+    _check_plot(args.plot)
+    print(f"lmm-jax {lmm.__version__} demo: the paper's geodesic sphere (nu={args.nu})")
+    points = np.asarray(lmm.icosphere(args.nu), dtype=_dtype(args))
+    rings = _build(points, args, progress)
+    exact_a, exact_v = 4 * np.pi, 4 * np.pi / 3
+    with progress.step("area and volume"):
+        rows = [
+            ("area", float(lmm.area(points, rings)), exact_a),
+            ("volume", float(lmm.volume(points, rings)), exact_v),
+            ("volume, eq. 20", float(lmm.volume(points, rings, method="pca")), exact_v),
+        ]
     print(f"points          {points.shape[0]} in R^{points.shape[1]}")
     for name, value, exact in rows:
         print(f"{name:15s} {value:.6f}  exact {exact:.6f}  error {abs(value / exact - 1):.3%}")
     stats = rings.stats()
     print("rings           " + ", ".join(f"{k}={v:.4g}" for k, v in stats.items()))
-    values, _ = lmm.eigs(points, rings, 16)
+    values, vectors = _eigs(points, rings, 16, progress)
     exact = np.repeat([0, 2, 6, 12], [1, 3, 5, 7])
-    print("eigenvalues     " + " ".join(f"{v:.4f}" for v in np.asarray(values)))
+    print("eigenvalues     " + " ".join(f"{v:.4f}" for v in values))
     print("exact l(l+1)    " + " ".join(f"{v:.4f}" for v in exact))
-    grad = np.asarray(jax.grad(lmm.area)(jax.numpy.asarray(points), rings))
+    with progress.step("area gradient"):
+        grad = np.asarray(jax.grad(lmm.area)(jax.numpy.asarray(points), rings))
     radial = np.einsum("ij,ij->i", grad, points).mean()
     ideal = 8 * np.pi / len(points)  # d area = 8 pi r dr spread over N points
     print(f"d area / d p    mean radial part {radial:.6f}  (8 pi / N = {ideal:.6f})")
+    if args.plot:
+        with progress.step(f"plotting {args.plot}"):
+            _plot_fields(
+                args.plot,
+                points,
+                _eigen_panels(values, vectors),
+                f"Laplace-Beltrami eigenfunctions, geodesic sphere, {len(points)} points",
+            )
     return 0
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(
-        prog="lmm-jax", description="The local mesh method on point clouds, in JAX."
+def _info(args: argparse.Namespace, progress: _Progress) -> int:
+    from scipy.spatial import cKDTree
+
+    import lmm_jax as lmm
+
+    points, rings = _load(args, progress)
+    n_pts, dim = points.shape
+    _row("file", str(args.file))
+    _row("points", f"{n_pts} in R^{dim} ({np.dtype(points.dtype).name})")
+    low, high = points.min(axis=0), points.max(axis=0)
+    _row("extent", " x ".join(f"[{a:.4g}, {b:.4g}]" for a, b in zip(low, high, strict=True)))
+    # The median distance to the nearest other point: the sampling's scale.
+    spacing = float(np.median(cKDTree(points).query(points, k=2)[0][:, 1]))
+    _row("spacing", f"{spacing:.4g} (median nearest-neighbour distance)")
+    stats = rings.stats()
+    _row("rings", ", ".join(f"{k}={v:.4g}" for k, v in stats.items()))
+    repairs = np.asarray(rings.repairs)
+    flags = [
+        ("ties", lmm.REPAIR_TIE),
+        ("uncertified", lmm.REPAIR_UNCERTIFIED),
+        ("orientation", lmm.REPAIR_ORIENTATION),
+        ("on_normal", lmm.REPAIR_ON_NORMAL),
+    ]
+    _row(
+        "repairs",
+        ", ".join(f"{name}={np.count_nonzero(repairs & flag)}" for name, flag in flags)
+        + " (points with each flag)",
     )
-    sub = parser.add_subparsers(dest="command", required=True)
+    _row(
+        "boundary",
+        f"{rings.n_boundary} open rings"
+        + (" (closed surface)" if rings.closed else " (a boundary, or rings that failed)"),
+    )
+    _row("components", str(rings.n_components))
+    with progress.step("area"):
+        area = float(lmm.area(points, rings))
+    _row("area", f"{area:.10g}")
+    if dim != 3:
+        _row("volume", f"not computed: the points are in R^{dim}, volume needs R^3")
+    elif not rings.closed:
+        _row(
+            "volume",
+            f"not computed: {rings.n_boundary} rings are open, the surface is not closed",
+        )
+    else:
+        with progress.step("volume"):
+            volume = float(lmm.volume(points, rings))
+        _row("volume", f"{volume:.10g}")
+    return 0
+
+
+def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
+    _check_out(args.out, (".npz", ".csv"), "--out")
+    _check_plot(args.plot)
+    points, rings = _load(args, progress, lambda n_pts: _check_count(args.count, n_pts))
+    values, vectors = _eigs(
+        points,
+        rings,
+        args.count,
+        progress,
+        lumped=args.mass == "lumped",
+        symmetrize=args.symmetrize,
+        method=args.method,
+    )
+    print(f"# {len(values)} smallest eigenvalues of S v = lambda M v, {len(points)} points")
+    print("# index eigenvalue")
+    for i, value in enumerate(values):
+        print(f"{i:7d} {value:.10g}")
+    if args.out:
+        if Path(args.out).suffix.lower() == ".npz":
+            np.savez(args.out, eigenvalues=values, eigenvectors=vectors, points=points)
+        else:
+            _write_table(args.out, "index,eigenvalue", np.arange(len(values)), values)
+        progress.say(f"wrote {args.out}")
+    if args.plot:
+        with progress.step(f"plotting {args.plot}"):
+            _plot_fields(
+                args.plot,
+                points,
+                _eigen_panels(values, vectors),
+                f"Laplace-Beltrami eigenfunctions of {Path(args.file).name}",
+            )
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# Command line
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from err
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _columns(text: str) -> list[int]:
+    try:
+        return [int(part) for part in text.split(",")]
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(
+            f"expected comma-separated column numbers like 0,1,2, got {text!r}"
+        ) from err
+
+
+_FORMATS_HELP = (
+    "FILE is a point cloud, one point per row, in R^n (n >= 2): .npy (a 2-D array), .npz "
+    "(the array 'points', or the only 2-D one), .xyz/.txt/.csv (numeric columns, whitespace or "
+    "comma separated, '#' comments, an optional header line), or the vertices of a mesh in "
+    '.ply (ASCII or binary), .obj or .off (these need meshio: pip install "lmm-jax[io]").'
+)
+
+
+class _Formatter(argparse.HelpFormatter):
+    """Wraps descriptions like argparse does, but keeps their paragraphs (blank lines)."""
+
+    def _fill_text(self, text: str, width: int, indent: str) -> str:
+        return "\n\n".join(
+            super(_Formatter, self)._fill_text(part, width, indent) for part in text.split("\n\n")
+        )
+
+
+def _parser() -> argparse.ArgumentParser:
+    formatter = _Formatter
+    parser = argparse.ArgumentParser(
+        prog="lmm-jax",
+        description="The local mesh method (Lai, Liang, Zhao) on point clouds, in JAX: "
+        "area, volume, Laplace-Beltrami spectra and geodesic distances of a raw point cloud.",
+        epilog="Run 'lmm-jax COMMAND --help' for the options of each command. Results go to "
+        "stdout, progress lines to stderr. Exit status: 0 done, 2 bad input or options, "
+        "1 a computation failed.",
+        formatter_class=formatter,
+    )
+
+    common = argparse.ArgumentParser(add_help=False)
+    group = common.add_argument_group("ring and precision options")
+    group.add_argument(
+        "--neighbors",
+        type=_positive_int,
+        default=None,
+        metavar="K",
+        help="use exactly K nearest neighbours per point to build the rings (the paper's fixed "
+        "K, 3 <= K < N); default: adaptive, from 12 doubling where a ring is open or not "
+        "certain, up to 96",
+    )
+    group.add_argument(
+        "--x64",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="compute in float64 (the accuracy the tests and README claim); --no-x64 computes "
+        "in float32",
+    )
+    group.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
+
+    from_file = argparse.ArgumentParser(add_help=False)
+    from_file.add_argument("file", metavar="FILE", help="the point cloud (formats below)")
+    from_file.add_argument(
+        "--columns",
+        type=_columns,
+        default=None,
+        metavar="I,J,...",
+        help="use only these columns of the file as coordinates (0-based), e.g. 0,1,2 for an "
+        ".xyz file that also holds normals or colours; default: all columns",
+    )
+
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
     demo = sub.add_parser(
-        "demo", help="the built-in example: area, volume, rings, eigenvalues, an area gradient"
+        "demo",
+        parents=[common],
+        formatter_class=formatter,
+        help="the built-in example: area, volume, rings, eigenvalues, an area gradient",
+        description="The paper's geodesic sphere: area and volume against the exact values, "
+        "ring statistics, the first 16 Laplace-Beltrami eigenvalues against l(l+1), and the "
+        "gradient of the area with respect to the points (by jax.grad).",
     )
     demo.add_argument(
-        "--nu", type=int, default=10, help="geodesic sphere subdivision: 10 nu^2 + 2 points"
+        "--nu",
+        type=_positive_int,
+        default=10,
+        help="geodesic sphere subdivision: 10 nu^2 + 2 points (default 10: 1002 points)",
+    )
+    demo.add_argument(
+        "--plot", metavar="PNG", help="also draw a few eigenfunctions on the points to this file"
     )
     demo.set_defaults(run=_demo)
-    args = parser.parse_args(argv)
+
+    info = sub.add_parser(
+        "info",
+        parents=[from_file, common],
+        formatter_class=formatter,
+        help="points, rings, repairs, boundary, components, area and volume of a cloud",
+        description="Read a point cloud, build its rings and report: size and extent, ring "
+        "statistics (rings.stats()), how many points needed each repair (ties: a cocircular "
+        "tie decided by the global rule; uncertified: a farther point could still change the "
+        "ring; orientation: the ring disagrees with a neighbour, a non-orientable or folded "
+        "surface; on_normal: a neighbour on the normal line was left out), open rings, "
+        "connected components, the area, and the volume when the surface is closed and in R^3."
+        "\n\n" + _FORMATS_HELP,
+    )
+    info.set_defaults(run=_info)
+
+    spectrum = sub.add_parser(
+        "spectrum",
+        parents=[from_file, common],
+        formatter_class=formatter,
+        help="the smallest Laplace-Beltrami eigenvalues (and eigenvectors) of a cloud",
+        description="The K smallest eigenpairs of S v = lambda M v (the paper's eq. 26), "
+        "ascending; eigenvalues are printed to stdout, one per line. Surfaces with boundary "
+        "get the natural (Neumann) condition.\n\n" + _FORMATS_HELP,
+    )
+    spectrum.add_argument(
+        "-k",
+        "--count",
+        type=_positive_int,
+        default=10,
+        metavar="K",
+        help="number of eigenpairs, 1 <= K < N (default 10)",
+    )
+    spectrum.add_argument(
+        "--out",
+        metavar="FILE",
+        help="write the results: .npz (eigenvalues, eigenvectors (N, K), points) or .csv "
+        "(index,eigenvalue, one row per eigenvalue)",
+    )
+    spectrum.add_argument(
+        "--plot", metavar="PNG", help="draw up to six eigenfunctions on the points to this file"
+    )
+    spectrum.add_argument(
+        "--mass",
+        choices=("lumped", "consistent"),
+        default="lumped",
+        help="mass matrix: lumped (diagonal, default, the more accurate here) or consistent "
+        "(eq. 15, the paper's local-mesh row of Fig. 4)",
+    )
+    spectrum.add_argument(
+        "--symmetrize",
+        choices=("average", "select"),
+        default="average",
+        help="stiffness symmetrisation: average (eq. 24, default) or select (eq. 25)",
+    )
+    spectrum.add_argument(
+        "--method",
+        choices=("auto", "dense", "sparse", "jax-dense"),
+        default="auto",
+        help="eigensolver: auto (default: SciPy dense up to 500 points, shift-invert sparse "
+        "above), dense, sparse, or jax-dense (dense in JAX, for small clouds)",
+    )
+    spectrum.set_defaults(run=_spectrum)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the command line ``lmm-jax ARGS`` (``argv`` defaults to ``sys.argv[1:]``).
+
+    Returns the exit status instead of exiting, so that it can be called in-process; the
+    float64 setting of JAX is restored on return.
+    """
+    parser = _parser()
     try:
-        return args.run(args)
-    except (ValueError, TypeError) as err:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse exits on --help (0) and on bad options (2)
+        return exc.code if isinstance(exc.code, int) else 0 if exc.code is None else 2
+
+    # JAX is imported only now, so that --help and option errors are immediate.
+    import jax
+
+    progress = _Progress(args.quiet)
+    previous_x64 = bool(jax.config.jax_enable_x64)
+    jax.config.update("jax_enable_x64", args.x64)
+
+    def show_warning(message, category, filename, lineno, file=None, line=None) -> None:
+        progress.end_line()
+        print(f"lmm-jax: warning: {message}", file=sys.stderr, flush=True)
+
+    run: Callable[[argparse.Namespace, _Progress], int] = args.run
+    try:
+        with warnings.catch_warnings():  # restores warnings.showwarning on exit
+            warnings.showwarning = show_warning
+            return run(args, progress)
+    except (ValueError, TypeError, OSError, ImportError) as err:
+        # Bad input: the message names the file or option and the fix; no traceback.
+        progress.end_line()
         print(f"lmm-jax: error: {err}", file=sys.stderr)
         return 2
+    except RuntimeError as err:
+        progress.end_line()
+        print(f"lmm-jax: error: {err}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        progress.end_line()
+        print("lmm-jax: interrupted", file=sys.stderr)
+        return 130
+    finally:
+        jax.config.update("jax_enable_x64", previous_x64)
 
 
 if __name__ == "__main__":  # pragma: no cover

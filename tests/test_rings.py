@@ -114,14 +114,6 @@ def test_rings_is_a_pytree(ico10):
     assert float(jax.jit(lmm.area)(points, again)) == pytest.approx(float(lmm.area(points, rings)))
 
 
-def test_cli_demo(capsys):
-    from lmm_jax._cli import main
-
-    assert main(["demo", "--nu", "6"]) == 0
-    out = capsys.readouterr().out
-    assert "area" in out and "volume" in out and "rings" in out
-
-
 def test_non_orientable_surface_is_flagged():
     """A Mobius strip has no consistent orientation: some rings must report the conflict."""
     rng = np.random.default_rng(0)

@@ -1,0 +1,351 @@
+"""The ``lmm-jax`` command line and the file readers, run in-process on small clouds."""
+
+from __future__ import annotations
+
+import re
+import sys
+
+import jax
+import meshio  # a dev dependency: writes the mesh formats read through the optional extra io
+import numpy as np
+import pytest
+
+import lmm_jax as lmm
+from lmm_jax._cli import main
+from lmm_jax._io import read_points
+
+PNG = b"\x89PNG\r\n\x1a\n"
+NU = 6  # 362 points: every command takes well under a second on it
+# The rings of a geodesic grid tile the grid's own triangles, so area and volume are those of
+# the inscribed polyhedron: 0.85% and 1.5% below 4 pi and 4 pi / 3 at nu = 6.
+EXACT = np.repeat([0.0, 2.0, 6.0], [1, 3, 5])  # l(l+1) with multiplicity 2l + 1
+
+
+@pytest.fixture(scope="module")
+def sphere():
+    """The geodesic sphere, its faces, and its polyhedral area and volume."""
+    points, faces = lmm.icosphere(NU, return_faces=True)
+    a, b, c = (points[faces[:, i]] for i in range(3))
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1).sum()
+    volume = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() / 6
+    return points, faces, area, volume
+
+
+@pytest.fixture(scope="module")
+def npy(sphere, tmp_path_factory):
+    path = tmp_path_factory.mktemp("cloud") / "sphere.npy"
+    np.save(path, sphere[0])
+    return path
+
+
+def run(capsys, *args) -> tuple[int, str, str]:
+    """``lmm-jax ARGS`` in-process: exit status, stdout, stderr."""
+    code = main([str(a) for a in args])
+    captured = capsys.readouterr()
+    return code, captured.out, captured.err
+
+
+def value(out: str, label: str) -> float:
+    """The number after ``label`` at the start of a report line."""
+    match = re.search(rf"^{re.escape(label)}\s+(\S+)", out, re.MULTILINE)
+    assert match, f"no line {label!r} in\n{out}"
+    return float(match.group(1))
+
+
+def spectrum_values(out: str) -> np.ndarray:
+    rows = [line.split() for line in out.splitlines() if line and not line.startswith("#")]
+    assert [int(r[0]) for r in rows] == list(range(len(rows)))
+    return np.array([float(r[1]) for r in rows])
+
+
+# --------------------------------------------------------------------------------------------
+# Writers of every supported format, all holding the same sphere.
+
+
+def _write(kind: str, path, points, faces) -> None:
+    if kind == "npz":
+        np.savez(path, points=points, faces=faces)
+    elif kind == "npz-only-2d":
+        np.savez(path, cloud=points, scale=np.float64(1.0))
+    elif kind == "csv-header":
+        np.savetxt(path, points, delimiter=",", header="x,y,z", comments="")
+    elif kind == "csv":
+        np.savetxt(path, points, delimiter=", ", fmt="%.17g")
+    elif kind == "xyz":
+        np.savetxt(path, points, fmt="%.17g")
+    elif kind == "txt-comments":
+        np.savetxt(path, points, fmt="%.17g", header="a sphere\nx y z")  # '# ' comment lines
+    elif kind == "txt-header":
+        np.savetxt(path, points, fmt="%.17g", header="x y z", comments="")
+    elif kind in ("ply-ascii", "ply-binary"):
+        meshio.write_points_cells(
+            path, points, [("triangle", faces.astype(np.int32))], binary=kind == "ply-binary"
+        )
+    else:  # obj, off
+        meshio.write_points_cells(path, points, [("triangle", faces)])
+
+
+FORMATS = {
+    "npz": "npz",
+    "npz-only-2d": "npz",
+    "csv-header": "csv",
+    "csv": "csv",
+    "xyz": "xyz",
+    "txt-comments": "txt",
+    "txt-header": "txt",
+    "ply-ascii": "ply",
+    "ply-binary": "ply",
+    "obj": "obj",
+    "off": "off",
+}
+
+
+@pytest.mark.parametrize("kind", FORMATS)
+def test_read_points_every_format(kind, sphere, tmp_path):
+    points, faces = sphere[:2]
+    path = tmp_path / f"sphere.{FORMATS[kind]}"
+    _write(kind, path, points, faces)
+    got = read_points(path)
+    assert got.dtype == np.float64 and got.flags.c_contiguous
+    np.testing.assert_allclose(got, points, rtol=0, atol=1e-15)
+
+
+def test_read_points_npy_and_integer_arrays(tmp_path):
+    grid = np.stack(np.meshgrid(np.arange(4), np.arange(3)), -1).reshape(-1, 2)
+    with open(tmp_path / "grid.NPY", "wb") as fh:  # np.save would append ".npy" to the name
+        np.save(fh, grid)  # the extension is matched case-insensitively
+    got = read_points(tmp_path / "grid.NPY")
+    assert got.dtype == np.float64 and np.array_equal(got, grid)
+
+
+@pytest.mark.parametrize("kind", ["csv-header", "xyz", "ply-binary", "obj", "off"])
+def test_info_reads_each_format(kind, sphere, tmp_path, capsys):
+    points, faces, area, volume = sphere
+    path = tmp_path / f"sphere.{FORMATS[kind]}"
+    _write(kind, path, points, faces)
+    code, out, err = run(capsys, "info", path)
+    assert code == 0, err
+    assert re.search(r"^points\s+362 in R\^3 \(float64\)", out, re.MULTILINE)
+    assert value(out, "area") == pytest.approx(area, rel=1e-9)
+    assert value(out, "volume") == pytest.approx(volume, rel=1e-9)
+    assert abs(value(out, "area") / (4 * np.pi) - 1) < 0.009
+    assert value(out, "components") == 1
+    assert re.search(r"^boundary\s+0 open rings \(closed surface\)", out, re.MULTILINE)
+    assert "repairs         ties=0, uncertified=0, orientation=0, on_normal=0" in out
+    assert "k_min=12" in out and "triangles_max=6" in out
+    # Progress goes to stderr, with timings; stdout holds only the report.
+    assert "reading" in err and "building rings" in err and re.search(r"\d\.\d\d s", err)
+    assert "lmm-jax:" not in out
+
+
+def test_info_open_surface_and_higher_dimension(tmp_path, capsys):
+    np.save(tmp_path / "plane.npy", lmm.planar_grid(12))
+    code, out, err = run(capsys, "info", tmp_path / "plane.npy", "-q")
+    assert code == 0, err
+    assert err == ""  # --quiet
+    assert value(out, "boundary") == 44  # the rim of a 12 x 12 grid
+    assert value(out, "area") == pytest.approx(1.0, rel=1e-9)  # the unit square, exactly
+    assert "volume          not computed: 44 rings are open" in out
+
+    np.save(tmp_path / "torus.npy", lmm.flat_torus(16))
+    code, out, err = run(capsys, "info", tmp_path / "torus.npy", "-q")
+    assert code == 0, err
+    assert re.search(r"^points\s+256 in R\^4", out, re.MULTILINE)
+    assert "volume          not computed: the points are in R^4, volume needs R^3" in out
+
+
+def test_info_fixed_k_float32_and_columns(sphere, tmp_path, capsys):
+    points, _, area, _ = sphere
+    normals = points  # an .xyz with normals: six columns, of which the first three are points
+    np.savetxt(tmp_path / "oriented.xyz", np.hstack([points, normals]))
+    x64 = jax.config.jax_enable_x64
+    code, out, err = run(
+        capsys, "info", tmp_path / "oriented.xyz", "--columns", "0,1,2", "--neighbors", "10",
+        "--no-x64",
+    )  # fmt: skip
+    assert code == 0, err
+    assert jax.config.jax_enable_x64 == x64  # main restores the setting
+    assert "(float32)" in out and "K = 10" in err and "k_max=10" in out
+    assert value(out, "area") == pytest.approx(area, rel=1e-5)
+
+    code, out, err = run(capsys, "info", tmp_path / "oriented.xyz", "--columns", "0,1,6")
+    assert code == 2 and "--columns 6 is out of range" in err
+
+
+def test_spectrum_prints_writes_and_plots(npy, sphere, tmp_path, capsys):
+    out_npz, out_csv, png = tmp_path / "s.npz", tmp_path / "s.csv", tmp_path / "s.png"
+    code, out, err = run(capsys, "spectrum", npy, "-k", 9, "--out", out_npz, "--plot", png)
+    assert code == 0, err
+    values = spectrum_values(out)
+    assert len(values) == 9
+    assert abs(values[0]) < 1e-10
+    np.testing.assert_allclose(values[1:], EXACT[1:], rtol=0.02)  # 5.94 for 6 at this size
+    with np.load(out_npz) as saved:
+        assert set(saved.files) == {"eigenvalues", "eigenvectors", "points"}
+        np.testing.assert_allclose(saved["eigenvalues"], values, rtol=1e-9, atol=1e-12)
+        assert saved["eigenvectors"].shape == (362, 9)
+        np.testing.assert_array_equal(saved["points"], sphere[0])
+        first = saved["eigenvectors"][:, 0]
+        assert np.ptp(first) < 1e-8 * np.abs(first).max()  # the constant eigenfunction
+    assert png.read_bytes()[:8] == PNG
+    assert "solving for 9 eigenpairs" in err and f"wrote {out_npz}" in err
+
+    code, out, err = run(capsys, "spectrum", npy, "--count", 4, "--out", out_csv, "-q")
+    assert code == 0, err
+    table = np.loadtxt(out_csv, delimiter=",", skiprows=1)
+    assert out_csv.read_text().splitlines()[0] == "index,eigenvalue"
+    np.testing.assert_array_equal(table[:, 0], np.arange(4))
+    np.testing.assert_allclose(table[:, 1], values[:4], rtol=1e-9, atol=1e-12)
+
+
+def test_spectrum_options(npy, capsys):
+    code, out, err = run(
+        capsys, "spectrum", npy, "-k", 4, "--mass", "consistent", "--symmetrize", "select",
+        "--method", "sparse", "-q",
+    )  # fmt: skip
+    assert code == 0, err
+    np.testing.assert_allclose(spectrum_values(out)[1:], 2.0, rtol=0.02)
+
+
+def test_demo(tmp_path, capsys):
+    png = tmp_path / "demo.png"
+    code, out, err = run(capsys, "demo", "--nu", NU, "--plot", png)
+    assert code == 0, err
+    assert "area" in out and "volume" in out and "rings" in out
+    assert abs(value(out, "area") / (4 * np.pi) - 1) < 0.009
+    line = re.search(r"^eigenvalues\s+(.*)$", out, re.MULTILINE).group(1)
+    eigenvalues = np.array(line.split(), dtype=float)
+    assert len(eigenvalues) == 16
+    np.testing.assert_allclose(eigenvalues[1:9], EXACT[1:], rtol=0.02)
+    assert "exact l(l+1)" in out and "d area / d p" in out
+    assert png.read_bytes()[:8] == PNG
+
+
+def test_help_explains_every_option(capsys):
+    assert main(["--help"]) == 0
+    top = capsys.readouterr().out
+    assert all(name in top for name in ("demo", "info", "spectrum"))
+    assert main(["spectrum", "--help"]) == 0
+    text = capsys.readouterr().out
+    options = "--count --out --plot --neighbors --x64 --no-x64 --quiet --columns --mass"
+    for option in options.split() + ["--symmetrize", "--method", ".ply", "lmm-jax[io]"]:
+        assert option in text, option
+
+
+# --------------------------------------------------------------------------------------------
+# Errors: status 2 and one line naming the problem, never a traceback.
+
+
+def _bad_files(tmp_path, points):
+    """(file, words the message must contain) for each unreadable input."""
+    cases = []
+
+    def add(name, words, write):
+        path = tmp_path / name
+        write(path)
+        cases.append((path, words))
+
+    add("cloud.vtk", ["unknown file format '.vtk'", ".npy", ".ply"], lambda p: p.write_text("x"))
+    add("noext", ["unknown file format '(no extension)'"], lambda p: p.write_text("x"))
+    add(
+        "keys.npz",
+        ["no array named 'points'", "several 2-D arrays", "a (362, 3)", "b (362, 3)"],
+        lambda p: np.savez(p, a=points, b=points),
+    )
+    add(
+        "flat.npz",
+        ["no 2-D array", "x (5,)"],
+        lambda p: np.savez(p, x=np.zeros(5)),
+    )
+    add(
+        "words.csv",
+        ["not a numeric table", "line 3", "'1,oops,2'"],
+        lambda p: p.write_text("x,y,z\n0,0,1\n1,oops,2\n"),
+    )
+    add(
+        "ragged.txt",
+        ["line 3 has 2 columns, earlier lines 3"],
+        lambda p: p.write_text("0 0 1\n0 1 0\n1 0\n"),
+    )
+    add("empty.xyz", ["no data"], lambda p: p.write_text("# only a comment\n\n"))
+    add("header.csv", ["no data rows after the header"], lambda p: p.write_text("x,y,z\n"))
+    add("vector.npy", ["2-D array", "(362,)"], lambda p: np.save(p, points[:, 0]))
+    add("text.npy", ["real numeric array", "dtype <U1"], lambda p: np.save(p, np.full((4, 3), "a")))
+    add("broken.npy", ["not a readable .npy"], lambda p: p.write_bytes(b"\x93NUMPY garbage"))
+    add("broken.npz", ["not a readable .npz"], lambda p: p.write_bytes(b"PK not a zip"))
+    # meshio loops forever on a truncated PLY or OFF header: the reader must refuse it first.
+    add(
+        "truncated.ply",
+        ["PLY header has no end_header"],
+        lambda p: p.write_text("ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\n"),
+    )
+    add(
+        "truncated.off", ["ends before its vertex and face counts"], lambda p: p.write_text("OFF\n")
+    )
+    add("notply.ply", ["not a PLY file"], lambda p: p.write_text("solid cube\n"))
+    add(
+        "broken.ply",
+        ["cannot read as PLY"],
+        lambda p: p.write_text(
+            "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n"
+        ),  # fmt: skip
+    )
+    add("broken.off", ["cannot read as OFF"], lambda p: p.write_text("OFF\n3 1\n0 0 0\n"))
+    # Files that read but that the library rejects (its ValueError / TypeError).
+    add("line.csv", ["n >= 2"], lambda p: np.savetxt(p, points[:, 0]))
+    add("twins.npy", ["duplicate", "np.unique"], lambda p: np.save(p, np.vstack([points] * 2)))
+    add("nan.npy", ["NaN"], lambda p: np.save(p, np.where(points > 0.99, np.nan, points)))
+    return cases
+
+
+def test_unreadable_files_exit_2(sphere, tmp_path, capsys):
+    for path, words in _bad_files(tmp_path, sphere[0]):
+        code, out, err = run(capsys, "info", path)
+        assert code == 2, path
+        message = err.strip().splitlines()[-1]
+        assert message.startswith("lmm-jax: error: "), err
+        assert all(w in message for w in words), (words, message)
+        assert "Traceback" not in err and out == ""
+
+
+def test_missing_file_and_directory(tmp_path, capsys):
+    code, _, err = run(capsys, "spectrum", tmp_path / "absent.npy")
+    assert code == 2 and "absent.npy: no such file" in err
+    code, _, err = run(capsys, "info", tmp_path)
+    assert code == 2 and "not a file" in err
+
+
+def test_mesh_formats_without_meshio(sphere, tmp_path, capsys, monkeypatch):
+    path = tmp_path / "sphere.off"
+    _write("off", path, *sphere[:2])
+    monkeypatch.setitem(sys.modules, "meshio", None)  # makes `import meshio` fail
+    code, _, err = run(capsys, "info", path)
+    assert code == 2 and 'pip install "lmm-jax[io]"' in err
+    np.save(tmp_path / "sphere.npy", sphere[0])  # the other formats do not need it
+    assert main(["info", str(tmp_path / "sphere.npy"), "-q"]) == 0
+
+
+def test_bad_options_exit_2(npy, tmp_path, capsys):
+    cases = [
+        (["info", npy, "--neighbors", 400], "--neighbors 400 is out of range", "[3, 361]"),
+        (["info", npy, "--neighbors", 2], "--neighbors 2 is out of range", "[3, 361]"),
+        (["spectrum", npy, "-k", 362], "-k 362 is out of range", "[1, 361]"),
+        (["spectrum", npy, "-k", 0], "argument -k/--count", "positive integer"),
+        (["spectrum", npy, "-k", "many"], "argument -k/--count", "'many'"),
+        (["spectrum", npy, "--out", tmp_path / "s.txt"], "unknown output format '.txt'", ".npz"),
+        (["spectrum", npy, "--out", tmp_path / "no" / "s.npz"], "does not exist", "no"),
+        (["spectrum", npy, "--plot", tmp_path / "s.xyz"], "--plot", "unknown output format"),
+        (["spectrum", npy, "--method", "magic"], "argument --method", "invalid choice"),
+        (["info", npy, "--columns", "x"], "argument --columns", "comma-separated"),
+        (["info"], "required", "FILE"),
+        (["transmogrify"], "invalid choice", "transmogrify"),
+        ([], "required", "COMMAND"),
+    ]
+    for args, *words in cases:
+        code, out, err = run(capsys, *args)
+        assert code == 2, args
+        assert all(w in err for w in words), (args, err)
+        assert "Traceback" not in err
+    # Options that cannot work are refused before the (long) solve, and nothing is written.
+    assert "solving" not in run(capsys, "spectrum", npy, "--out", tmp_path / "s.txt")[2]
+    assert not (tmp_path / "s.txt").exists()

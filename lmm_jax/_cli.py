@@ -128,7 +128,7 @@ def _plot_fields(
             zero, for eigenfunctions) or ``"positive"`` (for distances). Non-finite values
             (unreachable points) are drawn in grey.
         title: the figure's title.
-        marks: indices of points to mark (distance sources).
+        marks: indices of points to mark on the ``"positive"`` panels (distance sources).
     """
     from matplotlib.figure import Figure
 
@@ -158,7 +158,7 @@ def _plot_fields(
         if (~good).any():
             ax.scatter(*coords[:, ~good], c="lightgrey", s=size, linewidths=0)
         art = ax.scatter(*coords[:, good], c=values[good], s=size, linewidths=0, **style)
-        if marks is not None and len(marks):
+        if marks is not None and len(marks) and kind == "positive":  # sources of a distance
             ax.scatter(*coords[:, marks], c="red", s=40, marker="*", linewidths=0)
         fig.colorbar(art, ax=ax, shrink=0.7)
         ax.set_title(name)
@@ -287,13 +287,25 @@ def _demo(args: argparse.Namespace, progress: _Progress) -> int:
     radial = np.einsum("ij,ij->i", grad, points).mean()
     ideal = 8 * np.pi / len(points)  # d area = 8 pi r dr spread over N points
     print(f"d area / d p    mean radial part {radial:.6f}  (8 pi / N = {ideal:.6f})")
+    pole = int(np.argmax(points[:, 2]))
+    with progress.step("geodesic distance from the north pole"):
+        dist = np.asarray(lmm.distance(points, rings, pole))
+    # On the unit sphere the geodesic distance is the angle between the two points.
+    exact_d = np.arccos(np.clip(points @ points[pole], -1.0, 1.0))
+    far = int(np.argmax(dist))
+    print(
+        f"distance        {dist[far]:.6f}  exact {exact_d[far]:.6f}  error "
+        f"{abs(dist[far] / exact_d[far] - 1):.3%}  (pole to pole; largest error over all points "
+        f"{np.abs(dist - exact_d).max():.4f})"
+    )
     if args.plot:
         with progress.step(f"plotting {args.plot}"):
             _plot_fields(
                 args.plot,
                 points,
-                _eigen_panels(values, vectors),
-                f"Laplace-Beltrami eigenfunctions, geodesic sphere, {len(points)} points",
+                _eigen_panels(values, vectors)[:5] + [("distance from the pole", dist, "positive")],
+                f"Eigenfunctions and geodesic distance, geodesic sphere, {len(points)} points",
+                marks=np.array([pole]),
             )
     return 0
 
@@ -383,6 +395,57 @@ def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
     return 0
 
 
+def _check_sources(sources: list[int], n_pts: int) -> None:
+    bad = [i for i in sources if not 0 <= i < n_pts]
+    if bad:
+        raise ValueError(
+            f"--source {bad[0]} is out of range: point indices are 0 .. {n_pts - 1} for this "
+            f"cloud of {n_pts} points"
+        )
+
+
+def _distance(args: argparse.Namespace, progress: _Progress) -> int:
+    import lmm_jax as lmm
+
+    _check_out(args.out, (".npz", ".csv"), "--out")
+    _check_plot(args.plot)
+    sources = sorted(set(args.source))
+    points, rings = _load(args, progress, lambda n_pts: _check_sources(sources, n_pts))
+    options = {} if args.method is None else {"method": args.method}
+    label = f"source{'s' if len(sources) > 1 else ''}"
+    with progress.step(f"geodesic distance from {len(sources)} {label}"):
+        dist = np.asarray(lmm.distance(points, rings, sources, **options))
+    reached = np.isfinite(dist)
+    _row(label, ", ".join(map(str, sources)))
+    _row(
+        "distance",
+        f"min {dist[reached].min():.10g}  mean {dist[reached].mean():.10g}  "
+        f"max {dist[reached].max():.10g}",
+    )
+    far = int(np.flatnonzero(reached)[np.argmax(dist[reached])])
+    coords = ", ".join(f"{x:.6g}" for x in points[far])
+    _row("farthest", f"point {far} at distance {dist[far]:.10g}, ({coords})")
+    if not reached.all():
+        # inf: no ring path from any source (another component of the cloud).
+        _row("unreachable", f"{np.count_nonzero(~reached)} points (distance inf)")
+    if args.out:
+        if Path(args.out).suffix.lower() == ".npz":
+            np.savez(args.out, distance=dist, points=points, sources=np.asarray(sources))
+        else:
+            _write_table(args.out, "index,distance", np.arange(len(dist)), dist)
+        progress.say(f"wrote {args.out}")
+    if args.plot:
+        with progress.step(f"plotting {args.plot}"):
+            _plot_fields(
+                args.plot,
+                points,
+                [(f"distance from {label} {', '.join(map(str, sources[:5]))}", dist, "positive")],
+                f"Geodesic distance on {Path(args.file).name}",
+                marks=np.asarray(sources),
+            )
+    return 0
+
+
 # --------------------------------------------------------------------------------------------
 # Command line
 
@@ -394,6 +457,16 @@ def _positive_int(text: str) -> int:
         raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from err
     if value < 1:
         raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
+    return value
+
+
+def _index(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(f"expected a point index, got {text!r}") from err
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"point indices start at 0, got {value}")
     return value
 
 
@@ -472,10 +545,12 @@ def _parser() -> argparse.ArgumentParser:
         "demo",
         parents=[common],
         formatter_class=formatter,
-        help="the built-in example: area, volume, rings, eigenvalues, an area gradient",
+        help="the built-in example: area, volume, rings, eigenvalues, an area gradient, a "
+        "geodesic distance",
         description="The paper's geodesic sphere: area and volume against the exact values, "
-        "ring statistics, the first 16 Laplace-Beltrami eigenvalues against l(l+1), and the "
-        "gradient of the area with respect to the points (by jax.grad).",
+        "ring statistics, the first 16 Laplace-Beltrami eigenvalues against l(l+1), the "
+        "gradient of the area with respect to the points (by jax.grad), and the geodesic "
+        "distance from the north pole against the exact angle.",
     )
     demo.add_argument(
         "--nu",
@@ -484,7 +559,9 @@ def _parser() -> argparse.ArgumentParser:
         help="geodesic sphere subdivision: 10 nu^2 + 2 points (default 10: 1002 points)",
     )
     demo.add_argument(
-        "--plot", metavar="PNG", help="also draw a few eigenfunctions on the points to this file"
+        "--plot",
+        metavar="PNG",
+        help="also draw a few eigenfunctions and the distance map on the points to this file",
     )
     demo.set_defaults(run=_demo)
 
@@ -550,6 +627,42 @@ def _parser() -> argparse.ArgumentParser:
         "above), dense, sparse, or jax-dense (dense in JAX, for small clouds)",
     )
     spectrum.set_defaults(run=_spectrum)
+
+    distance = sub.add_parser(
+        "distance",
+        parents=[from_file, common],
+        formatter_class=formatter,
+        help="the geodesic distance map from one or more source points of a cloud",
+        description="The geodesic distance from the source points to every point: the "
+        "Eikonal equation (the paper's eq. 27) solved on the rings. Prints the sources, the "
+        "minimum, mean and maximum distance and the farthest point; points with no path from "
+        "a source (another component) get distance inf.\n\n" + _FORMATS_HELP,
+    )
+    distance.add_argument(
+        "--source",
+        type=_index,
+        action="append",
+        required=True,
+        metavar="I",
+        help="index of a source point (0-based row of FILE); repeat for several sources",
+    )
+    distance.add_argument(
+        "--method",
+        default=None,
+        metavar="NAME",
+        help="Eikonal solver of lmm_jax.distance: fmm (fast marching, the default), sweep "
+        "(fast sweeping) or parallel (Jacobi iterations, for accelerators)",
+    )
+    distance.add_argument(
+        "--out",
+        metavar="FILE",
+        help="write the results: .npz (distance, points, sources) or .csv (index,distance, "
+        "one row per point)",
+    )
+    distance.add_argument(
+        "--plot", metavar="PNG", help="draw the distance map on the points to this file"
+    )
+    distance.set_defaults(run=_distance)
     return parser
 
 

@@ -218,17 +218,78 @@ def test_demo(tmp_path, capsys):
     assert len(eigenvalues) == 16
     np.testing.assert_allclose(eigenvalues[1:9], EXACT[1:], rtol=0.02)
     assert "exact l(l+1)" in out and "d area / d p" in out
+    pole_to_pole = value(out, "distance")
+    assert 0.97 * np.pi < pole_to_pole <= np.pi  # the polyhedron's path is slightly shorter
     assert png.read_bytes()[:8] == PNG
+
+
+def test_distance_from_the_pole(npy, sphere, tmp_path, capsys):
+    points = sphere[0]
+    pole, antipode = int(np.argmax(points[:, 2])), int(np.argmin(points[:, 2]))
+    out_npz, png = tmp_path / "d.npz", tmp_path / "d.png"
+    code, out, err = run(
+        capsys, "distance", npy, "--source", pole, "--out", out_npz, "--plot", png,
+        "--method", "sweep",  # the same equations as the default fmm; faster on tiny clouds
+    )  # fmt: skip
+    assert code == 0, err
+    assert value(out, "source") == pole
+    line = re.search(r"^distance\s+min (\S+)\s+mean (\S+)\s+max (\S+)$", out, re.MULTILINE)
+    low, mean, high = map(float, line.groups())
+    # The ring distances are those of the inscribed polyhedron: slightly below the angle.
+    assert low == 0 and 0.97 * np.pi < high <= np.pi
+    assert re.search(
+        rf"^farthest\s+point {antipode} at distance {high:.10g}, \(", out, re.MULTILINE
+    )
+    assert "unreachable" not in out
+    with np.load(out_npz) as saved:
+        assert set(saved.files) == {"distance", "points", "sources"}
+        dist = saved["distance"]
+        np.testing.assert_array_equal(saved["sources"], [pole])
+        np.testing.assert_array_equal(saved["points"], points)
+    exact = np.arccos(np.clip(points @ points[pole], -1, 1))
+    assert np.abs(dist - exact).max() < 0.1 and dist.mean() == pytest.approx(mean, rel=1e-9)
+    assert png.read_bytes()[:8] == PNG
+    assert "geodesic distance from 1 source" in err
+
+
+def test_distance_several_sources_and_components(tmp_path, capsys):
+    """Two disjoint spheres, sources on the first: the second is unreachable (inf)."""
+    small = lmm.icosphere(4)  # 162 points
+    points = np.vstack([small, small + [3.0, 0.0, 0.0]])
+    np.save(tmp_path / "two.npy", points)
+    north, south = int(np.argmax(small[:, 2])), int(np.argmin(small[:, 2]))
+    out_csv = tmp_path / "d.csv"
+    code, out, err = run(
+        capsys, "distance", tmp_path / "two.npy", "--source", south, "--source", north,
+        "--source", north, "--method", "sweep", "--out", out_csv,
+    )  # fmt: skip
+    assert code == 0, err
+    assert f"sources         {min(north, south)}, {max(north, south)}\n" in out  # sorted, unique
+    assert "unreachable     162 points (distance inf)" in out
+    assert out_csv.read_text().splitlines()[0] == "index,distance"
+    table = np.loadtxt(out_csv, delimiter=",", skiprows=1)
+    np.testing.assert_array_equal(table[:, 0], np.arange(324))
+    dist = table[:, 1]
+    assert np.isinf(dist[162:]).all() and np.isfinite(dist[:162]).all()
+    exact = np.arccos(np.clip(small @ small[[north, south]].T, -1, 1)).min(axis=1)
+    assert dist[[north, south]].tolist() == [0, 0]
+    assert np.abs(dist[:162] - exact).max() < 0.1
+    # Over the reachable points: 0 at the sources, ~ pi / 2 at the equator.
+    assert re.search(r"^distance\s+min 0\s+mean \S+\s+max 1\.5", out, re.MULTILINE)
 
 
 def test_help_explains_every_option(capsys):
     assert main(["--help"]) == 0
     top = capsys.readouterr().out
-    assert all(name in top for name in ("demo", "info", "spectrum"))
+    assert all(name in top for name in ("demo", "info", "spectrum", "distance"))
     assert main(["spectrum", "--help"]) == 0
     text = capsys.readouterr().out
     options = "--count --out --plot --neighbors --x64 --no-x64 --quiet --columns --mass"
     for option in options.split() + ["--symmetrize", "--method", ".ply", "lmm-jax[io]"]:
+        assert option in text, option
+    assert main(["distance", "--help"]) == 0
+    text = capsys.readouterr().out
+    for option in ("--source", "--method", "fmm", "--out", "--plot", "--neighbors", "--columns"):
         assert option in text, option
 
 
@@ -337,6 +398,11 @@ def test_bad_options_exit_2(npy, tmp_path, capsys):
         (["spectrum", npy, "--plot", tmp_path / "s.xyz"], "--plot", "unknown output format"),
         (["spectrum", npy, "--method", "magic"], "argument --method", "invalid choice"),
         (["info", npy, "--columns", "x"], "argument --columns", "comma-separated"),
+        (["distance", npy, "--source", 362], "--source 362 is out of range", "0 .. 361"),
+        (["distance", npy, "--source", -1], "argument --source", "start at 0"),
+        (["distance", npy], "required", "--source"),
+        (["distance", npy, "--source", 0, "--method", "magic"], "method", "'magic'"),
+        (["distance", npy, "--source", 0, "--out", tmp_path / "d.npy"], "'.npy'", ".csv"),
         (["info"], "required", "FILE"),
         (["transmogrify"], "invalid choice", "transmogrify"),
         ([], "required", "COMMAND"),

@@ -53,7 +53,11 @@ class _Progress:
             self.end_line(" failed")
             raise
         note = info.get("note")
-        self.end_line(f" {note + ', ' if note else ''}{time.perf_counter() - start:.2f} s")
+        timing = f"{note + ', ' if note else ''}{time.perf_counter() - start:.2f} s"
+        if self.open_line:
+            self.end_line(f" {timing}")
+        elif not self.quiet:  # a warning broke the line: repeat the label with the timing
+            print(f"lmm-jax: {label}: done, {timing}", file=sys.stderr, flush=True)
 
     def end_line(self, text: str = "") -> None:
         """Finish a step's line (before a warning, an error or the step's timing)."""
@@ -62,6 +66,7 @@ class _Progress:
             self.open_line = False
 
     def say(self, text: str) -> None:
+        """A one-off progress line (e.g. a file written)."""
         if not self.quiet:
             self.end_line()
             print(f"lmm-jax: {text}", file=sys.stderr, flush=True)

@@ -198,6 +198,19 @@ def test_spectrum_prints_writes_and_plots(npy, sphere, tmp_path, capsys):
     np.testing.assert_allclose(table[:, 1], values[:4], rtol=1e-9, atol=1e-12)
 
 
+def test_warnings_go_to_stderr_between_progress_lines(tmp_path, capsys):
+    small = lmm.icosphere(3)  # two disjoint spheres: eigs warns, one zero per component
+    np.save(tmp_path / "two.npy", np.vstack([small, small + [3.0, 0.0, 0.0]]))
+    code, out, err = run(capsys, "spectrum", tmp_path / "two.npy", "-k", 3)
+    assert code == 0, err
+    np.testing.assert_allclose(spectrum_values(out)[:2], 0, atol=1e-9)
+    lines = err.splitlines()
+    warning = next(i for i, line in enumerate(lines) if line.startswith("lmm-jax: warning:"))
+    assert "2 connected components" in lines[warning]
+    assert lines[warning - 1] == "lmm-jax: solving for 3 eigenpairs ..."
+    assert re.fullmatch(r"lmm-jax: solving for 3 eigenpairs: done, \d+\.\d\d s", lines[warning + 1])
+
+
 def test_spectrum_options(npy, capsys):
     code, out, err = run(
         capsys, "spectrum", npy, "-k", 4, "--mass", "consistent", "--symmetrize", "select",
@@ -376,7 +389,7 @@ def test_missing_file_and_directory(tmp_path, capsys):
     assert code == 2 and "not a file" in err
 
 
-def test_mesh_formats_without_meshio(sphere, tmp_path, capsys, monkeypatch):
+def test_optional_dependencies_missing(sphere, tmp_path, capsys, monkeypatch):
     path = tmp_path / "sphere.off"
     _write("off", path, *sphere[:2])
     monkeypatch.setitem(sys.modules, "meshio", None)  # makes `import meshio` fail
@@ -384,6 +397,12 @@ def test_mesh_formats_without_meshio(sphere, tmp_path, capsys, monkeypatch):
     assert code == 2 and 'pip install "lmm-jax[io]"' in err
     np.save(tmp_path / "sphere.npy", sphere[0])  # the other formats do not need it
     assert main(["info", str(tmp_path / "sphere.npy"), "-q"]) == 0
+    capsys.readouterr()
+    for name in ("matplotlib", "matplotlib.backend_bases", "matplotlib.figure"):
+        monkeypatch.setitem(sys.modules, name, None)
+    code, out, err = run(capsys, "demo", "--plot", tmp_path / "demo.png")
+    assert code == 2 and 'pip install "lmm-jax[plot]"' in err
+    assert out == ""  # refused before computing anything
 
 
 def test_bad_options_exit_2(npy, tmp_path, capsys):

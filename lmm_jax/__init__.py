@@ -4,6 +4,7 @@ Connectivity is built once on the host (:func:`build_rings`); every geometric qu
 pure, differentiable JAX function of the points.
 """
 
+from ._eikonal import DISTANCE_METHODS, distance
 from ._examples import (
     embed,
     flat_torus,
@@ -14,6 +15,7 @@ from ._examples import (
     random_sphere,
     spot,
 )
+from ._geodesics import geodesic_path
 from ._geometry import TriangleGeometry, triangle_geometry
 from ._integrals import area, integrate, pca_normals, volume
 from ._matrices import RingMatrix, mass_matrix, stiffness_matrix
@@ -49,6 +51,9 @@ __all__ = [
     "eigs",
     "poisson",
     "heat",
+    "distance",
+    "DISTANCE_METHODS",
+    "geodesic_path",
     "integrate",
     "area",
     "volume",

@@ -1,0 +1,167 @@
+"""Geodesic paths traced back along a distance map (paper section 3.2, eq. 28).
+
+From the current point the path steps against the surface gradient of the distance, so it
+solves ``dX/ds = -grad_M d``. As in the paper the path is not restricted to cloud points: at each
+step a local PCA frame and a moving-least-squares (MLS) fit of both the surface,
+``z(x, y)`` with ``n - 2`` normal components, and the distance ``d(x, y)`` give the gradient and
+the next point on the fitted surface. Departures from the paper, both for accuracy: the step is a
+fixed fraction of the ring spacing instead of the exit point of the local first ring, and it is a
+midpoint (second-order Runge-Kutta) step within the chart, so the polyline's chord deficit falls
+like the step squared. This runs on the host (NumPy/SciPy): a path is a short sequence of small
+least-squares fits, not a kernel over the cloud, and it is not differentiated.
+"""
+
+from __future__ import annotations
+
+import numbers
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from . import _validate
+from ._rings import Rings
+
+__all__ = ["geodesic_path"]
+
+_WIDTH = 4.0  # Gaussian weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
+
+
+def _quadratic_basis(uv: np.ndarray) -> np.ndarray:
+    x, y = uv[..., 0], uv[..., 1]
+    return np.stack([np.ones_like(x), x, y, x * x, x * y, y * y], axis=-1)
+
+
+def _basis_derivatives(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    x, y = uv[0], uv[1]
+    zero, one = 0.0 * x, 1.0 + 0.0 * x
+    return (
+        np.array([zero, one, zero, 2 * x, y, zero]),
+        np.array([zero, zero, one, zero, x, 2 * y]),
+    )
+
+
+class _Chart:
+    """The MLS fit around one path point: a PCA frame and quadratic fits of the surface's
+    normal offsets and of the distance, weighted by a Gaussian of the neighbours' distance."""
+
+    def __init__(self, centre, neighbours, values):
+        rel = neighbours - centre
+        cov = (rel - rel.mean(axis=0)).T @ (rel - rel.mean(axis=0))
+        _, vecs = np.linalg.eigh(cov)
+        self.centre = centre
+        self.tangent = vecs[:, ::-1][:, :2]  # (n, 2)
+        self.normal = vecs[:, ::-1][:, 2:]  # (n, n - 2)
+        uv = rel @ self.tangent
+        r2 = np.sum(uv * uv, axis=1)
+        weights = np.sqrt(np.exp(-_WIDTH * r2 / r2.max()))
+        basis = _quadratic_basis(uv) * weights[:, None]
+        rhs = np.concatenate([rel @ self.normal, values[:, None]], axis=1) * weights[:, None]
+        coef, *_ = np.linalg.lstsq(basis, rhs, rcond=None)
+        self.z, self.d = coef[:, :-1], coef[:, -1]  # (6, n - 2), (6,)
+
+    def point(self, uv: np.ndarray) -> np.ndarray:
+        return self.centre + self.tangent @ uv + self.normal @ (_quadratic_basis(uv) @ self.z)
+
+    def descent(self, uv: np.ndarray) -> np.ndarray:
+        """``-G^{-1} grad d`` at ``uv``: the negative surface gradient in chart coordinates,
+        scaled to unit length in the surface metric ``G`` (zero where the gradient vanishes)."""
+        bx, by = _basis_derivatives(uv)
+        zx, zy = bx @ self.z, by @ self.z
+        metric = np.array([[1 + zx @ zx, zx @ zy], [zx @ zy, 1 + zy @ zy]])
+        direction = -np.linalg.solve(metric, np.array([bx @ self.d, by @ self.d]))
+        size = np.sqrt(max(direction @ metric @ direction, 0.0))
+        return direction / size if size > 0 else direction
+
+
+def geodesic_path(
+    points,
+    rings: Rings,
+    distance,
+    start,
+    *,
+    step: float | None = None,
+    k: int = 20,
+    max_steps: int | None = None,
+) -> np.ndarray:
+    """Trace a geodesic from ``start`` back to the source of a distance map (eq. 28).
+
+    Args:
+        points: ``(N, n)`` coordinates the distance map was computed on.
+        rings: their rings (for the shape check and the default step).
+        distance: ``(N,)`` distance map, e.g. from :func:`distance`; its zeros are the sources.
+        start: a point index, or an ``(n,)`` point on (or near) the sampled surface.
+        step: step length along the surface; default half the mean ring edge length.
+        k: neighbours in each MLS fit (at least 6 for the quadratic fits).
+        max_steps: a bound on the number of steps; default four times the start's distance in
+            steps, plus 100.
+
+    Returns:
+        float64 ``(m, n)`` polyline from ``start`` to the nearest source, its inner points on the
+        local MLS surfaces. Its length ``np.linalg.norm(np.diff(path, axis=0), axis=1).sum()``
+        approximates the geodesic distance. Not differentiable (a host computation).
+
+    Raises:
+        ValueError: bad arguments, or ``start`` has infinite distance (not connected to a
+            source).
+        RuntimeError: the source was not reached within ``max_steps``.
+    """
+    pts = _validate.host_points(points)
+    if pts.shape != (rings.n_points, rings.dim):
+        raise ValueError(
+            f"points has shape {pts.shape} but rings were built for {(rings.n_points, rings.dim)}"
+        )
+    dist = np.asarray(distance, dtype=np.float64)
+    if dist.shape != (rings.n_points,):
+        raise ValueError(f"distance must have shape ({rings.n_points},), got {dist.shape}")
+    if np.isnan(dist).any():
+        raise ValueError("distance contains NaN; compute it from finite points")
+    sources = np.flatnonzero(dist == 0)
+    if sources.size == 0:
+        raise ValueError("distance has no zeros, so no source to trace back to")
+    k = _validate.integer("k", k, 6, rings.n_points)
+    if isinstance(start, numbers.Integral) and not isinstance(start, bool):
+        start_index = _validate.integer("start", start, 0, rings.n_points - 1)
+        current = pts[start_index]
+        if not np.isfinite(dist[start_index]):
+            raise ValueError(f"start {start_index} is not connected to any source (distance inf)")
+    else:
+        current = np.asarray(start, dtype=np.float64)
+        if current.shape != (rings.dim,) or not np.isfinite(current).all():
+            raise ValueError(
+                f"start must be a point index or a finite point of shape ({rings.dim},)"
+            )
+    tree = cKDTree(pts)
+    reachable = np.isfinite(dist)
+    if step is None:
+        tri = np.asarray(rings.triangles)
+        mask = np.asarray(rings.triangle_mask)
+        step = 0.5 * float(
+            np.linalg.norm(pts[tri[..., 1]] - pts[tri[..., 0]], axis=-1)[mask].mean()
+        )
+    if not (isinstance(step, numbers.Real) and np.isfinite(step) and step > 0):
+        raise ValueError(f"step must be a positive length, got {step!r}")
+    source_tree = cKDTree(pts[sources])
+    d_start = dist[tree.query(current, k=1)[1]]
+    if max_steps is None:
+        max_steps = int(4 * d_start / step) + 100
+    path = [current]
+    for _ in range(max_steps):
+        gap, nearest = source_tree.query(current, k=1)
+        if gap <= step:
+            path.append(pts[sources[nearest]])
+            return np.asarray(path)
+        _, idx = tree.query(current, k=k)
+        idx = idx[reachable[idx]]
+        if idx.size < 6:
+            raise ValueError(f"fewer than 6 of the {k} neighbours of the path are reachable")
+        chart = _Chart(current, pts[idx], dist[idx])
+        half = 0.5 * step * chart.descent(np.zeros(2))
+        uv = step * chart.descent(half)
+        if not np.any(uv):  # a flat spot of the fitted distance: go to the lowest neighbour
+            uv = (pts[idx[np.argmin(dist[idx])]] - current) @ chart.tangent
+        current = chart.point(uv)
+        path.append(current)
+    raise RuntimeError(
+        f"the path did not reach a source within max_steps={max_steps}; raise max_steps or check "
+        "that the distance map decreases towards its source"
+    )

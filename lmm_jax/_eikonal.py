@@ -347,6 +347,8 @@ def _source_mask(sources, n_points: int) -> np.ndarray:
             "pass them as Python ints or a NumPy array, not a traced value"
         )
     arr = np.asarray(sources)
+    if arr.size == 0:
+        raise ValueError("sources is empty; give at least one point index")
     if arr.dtype == np.bool_ or not (
         np.issubdtype(arr.dtype, np.integer) or isinstance(sources, numbers.Integral)
     ):
@@ -355,8 +357,6 @@ def _source_mask(sources, n_points: int) -> np.ndarray:
             f"{sources!r} with dtype {arr.dtype}"
         )
     arr = arr.reshape(-1)
-    if arr.size == 0:
-        raise ValueError("sources is empty; give at least one point index")
     bad = (arr < 0) | (arr >= n_points)
     if bad.any():
         raise ValueError(
@@ -373,7 +373,7 @@ def distance(
     rings: Rings,
     sources,
     *,
-    method: str = "fmm",
+    method: str = "parallel",
     scheme: str = "circular",
 ) -> jax.Array:
     """Geodesic distance from a set of source points: the Eikonal equation (eq. 27) solved on the
@@ -386,19 +386,21 @@ def distance(
         sources: point indices where ``d = 0``: an int, or a non-empty sequence or integer array
             (duplicates are fine). Concrete host values, validated here; negative or out-of-range
             indices are an error (not wrapped around).
-        method: ``"fmm"`` (fast marching with a tournament-tree queue, then Jacobi polishing where
-            obtuse triangles break causality; the default, fastest on a CPU as measured in
-            ``benchmarks/eikonal.py``), ``"sweep"`` (fast sweeping: Gauss-Seidel in six orders
-            along the principal axes) or ``"parallel"`` (Jacobi iterations of all points at once,
-            the variant for accelerators). All three solve the same discrete equations and agree
-            to rounding.
+        method: ``"parallel"`` (the default: the fast iterative method, parallel updates of the
+            active band near the front; fastest as measured in ``benchmarks/eikonal.py`` and the
+            variant for accelerators), ``"fmm"`` (fast marching with a tournament-tree queue) or
+            ``"sweep"`` (Gauss-Seidel sweeps, each in order of the current estimate). On a CPU
+            the last two are sequential loops of small steps, which XLA runs slowly. All three
+            solve the same discrete equations and agree to rounding.
+        scheme: the triangle update: ``"circular"`` (default, a point-source wave) or
+            ``"planar"`` (the paper's plane wave); see the module docstring.
 
     Returns:
         ``(N,)`` distances in the points' dtype; ``0`` at the sources and ``inf`` at points with
-        no ring path to any source (another component of the cloud). Distances are those of the
-        piecewise-linear ring triangles, so on a sphere they are slightly below the smooth value
-        (like the area). If ``points`` holds NaN or inf, eagerly a ``ValueError``; under ``jit``
-        (where values cannot raise) the result is all NaN and the solver is not run.
+        no ring path to any source (another component of the cloud). The error is first order
+        in the spacing (the upwind scheme). If ``points`` holds NaN or inf, eagerly a
+        ``ValueError``; under ``jit`` (where values cannot raise) the result is all NaN and the
+        solver is not run.
 
     Differentiable with respect to ``points`` (``jax.grad``, ``jax.vjp``) by implicit
     differentiation of the converged equations, with finite gradients everywhere, the sources

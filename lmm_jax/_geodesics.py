@@ -80,7 +80,7 @@ def geodesic_path(
     start,
     *,
     step: float | None = None,
-    k: int = 20,
+    k: int = 12,
     max_steps: int | None = None,
 ) -> np.ndarray:
     """Trace a geodesic from ``start`` back to the source of a distance map (eq. 28).

@@ -1,0 +1,258 @@
+"""Eikonal distances (eq. 27) and geodesic paths (eq. 28): accuracy against exact distances and
+the paper's Table 2, gradients against central differences, invariances, bad input."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import lmm_jax as lmm
+
+# Paper Table 2, uniform sampling: relative error of the traced pole-to-pole path in R^10.
+TABLE2 = {10: 0.0389e-2, 14: 0.0190e-2, 20: 0.0100e-2, 28: 0.0053e-2, 40: 0.0029e-2}
+
+
+def _path_length(path):
+    return float(np.linalg.norm(np.diff(path, axis=0), axis=1).sum())
+
+
+@pytest.fixture(scope="module")
+def sphere4k():
+    points = lmm.random_sphere(4000, seed=1)
+    source = int(np.argmax(points[:, 2]))
+    exact = np.arccos(np.clip(points @ points[source], -1, 1))
+    return points, lmm.build_rings(points), source, exact
+
+
+@pytest.fixture(scope="module")
+def two_spheres():
+    a = lmm.random_sphere(300, seed=2)
+    points = np.concatenate([a, lmm.random_sphere(300, seed=3) + [5.0, 0, 0]])
+    return points, lmm.build_rings(points)
+
+
+# --- accuracy -----------------------------------------------------------------------------
+
+
+def test_line_source(plane):
+    points, rings = plane
+    left = np.flatnonzero(points[:, 0] == 0)
+    # The plane wave is exact for a straight front.
+    np.testing.assert_allclose(
+        lmm.distance(points, rings, left, scheme="planar"), points[:, 0], atol=1e-14
+    )
+    # The circular wave takes neighbours that see different sources for one virtual source and
+    # undershoots, by a first-order amount (measured 0.13 of the spacing at most).
+    d = np.asarray(lmm.distance(points, rings, left))
+    spacing = 1 / 29
+    assert np.all(d <= points[:, 0] + 1e-14)
+    assert np.max(points[:, 0] - d) < 0.2 * spacing
+
+
+def test_circular_update_is_exact_for_a_point_source_on_a_grid(plane):
+    points, rings = plane
+    centre = int(np.argmin(np.sum((points[:, :2] - 0.5) ** 2, axis=1)))
+    exact = np.linalg.norm(points - points[centre], axis=1)
+    np.testing.assert_allclose(lmm.distance(points, rings, centre), exact, atol=1e-13)
+    # The paper's plane wave overestimates near a point source (first order).
+    planar = np.asarray(lmm.distance(points, rings, centre, scheme="planar"))
+    assert 0.005 < np.mean(planar - exact) < 0.02
+
+
+def test_random_sphere_against_arccos(sphere4k):
+    points, rings, source, exact = sphere4k
+    circular = np.asarray(lmm.distance(points, rings, source))
+    planar = np.asarray(lmm.distance(points, rings, source, scheme="planar"))
+    # Measured 0.0039 and 0.0212 mean absolute error (spacing ~0.06).
+    assert np.mean(np.abs(circular - exact)) < 0.005
+    assert 0.015 < np.mean(np.abs(planar - exact)) < 0.025
+    assert circular[source] == 0 and np.all(np.isfinite(circular))
+
+
+def test_error_falls_with_resolution():
+    errors = []
+    for nu in (8, 16):
+        points = lmm.icosphere(nu)
+        source = int(np.argmax(points[:, 2]))
+        d = np.asarray(lmm.distance(points, lmm.build_rings(points), source))
+        errors.append(np.mean(np.abs(d - np.arccos(np.clip(points[:, 2], -1, 1)))))
+    assert errors[1] < 0.6 * errors[0], errors
+
+
+@pytest.mark.parametrize("method", ["fmm", "sweep"])
+def test_methods_agree(ellipsoid, method):
+    points, rings = ellipsoid
+    reference = lmm.distance(points, rings, [0, 7])
+    np.testing.assert_allclose(
+        lmm.distance(points, rings, [0, 7], method=method), reference, atol=1e-12
+    )
+
+
+def test_several_sources(ellipsoid):
+    points, rings = ellipsoid
+    one, two = (np.asarray(lmm.distance(points, rings, s)) for s in (0, 300))
+    both = np.asarray(lmm.distance(points, rings, [0, 300, 300]))
+    assert both[0] == 0 and both[300] == 0
+    assert np.all(both <= np.minimum(one, two) + 1e-12)
+    # Fronts mix near the bisector, where the circular wave undershoots (measured 0.0014).
+    assert np.mean(np.minimum(one, two) - both) < 3e-3
+
+
+def test_other_component_is_at_infinity(two_spheres):
+    points, rings = two_spheres
+    assert rings.n_components == 2
+    d = np.asarray(lmm.distance(points, rings, 0))
+    assert np.all(np.isfinite(d[:300])) and np.all(np.isinf(d[300:]))
+    g = jax.grad(lambda p: jnp.sum(jnp.where(jnp.isfinite(d), lmm.distance(p, rings, 0), 0.0)))(
+        jnp.asarray(points)
+    )
+    assert np.all(np.isfinite(g)) and np.all(np.asarray(g)[300:] == 0)
+
+
+@pytest.mark.parametrize("nu", sorted(TABLE2))
+def test_paper_table2_uniform_path_in_r10(nu):
+    sphere = lmm.icosphere(nu)
+    north, south = int(np.argmax(sphere[:, 2])), int(np.argmin(sphere[:, 2]))
+    points = lmm.embed(sphere, 10, seed=nu)
+    rings = lmm.build_rings(points)
+    path = lmm.geodesic_path(points, rings, lmm.distance(points, rings, north), south)
+    np.testing.assert_allclose(path[0], points[south])
+    np.testing.assert_allclose(path[-1], points[north])
+    # On the sphere: every path point within 1e-4 of the unit sphere around its centre.
+    centre = points.mean(axis=0)
+    assert np.abs(np.linalg.norm(path - centre, axis=1) - 1).max() < 1e-4
+    assert abs(_path_length(path) / np.pi - 1) < TABLE2[nu]  # measured 0.001% ... 0.0023%
+
+
+def test_random_sphere_path_in_r10_within_a_tenth_of_a_percent():
+    sphere = np.vstack([lmm.random_sphere(16002, seed=0), [[0, 0, 1], [0, 0, -1]]])
+    points = lmm.embed(sphere, 10, seed=0)
+    rings = lmm.build_rings(points)
+    d = lmm.distance(points, rings, 16002)
+    length = _path_length(lmm.geodesic_path(points, rings, d, 16003))
+    assert abs(length / np.pi - 1) < 1e-3  # measured 0.0069% (seed 0), 0.0138% (seed 1)
+
+
+def test_path_from_a_point_off_the_cloud(ico10):
+    points, rings = ico10
+    d = lmm.distance(points, rings, int(np.argmax(points[:, 2])))
+    start = np.array([1.0, 0.0, 0.0])
+    path = lmm.geodesic_path(points, rings, d, start)
+    assert abs(_path_length(path) - np.pi / 2) < 2e-3 * np.pi / 2
+
+
+# --- gradients ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("scheme", ["circular", "planar"])
+def test_gradient_matches_central_differences(ellipsoid, rng, scheme):
+    points, rings = ellipsoid
+    x = jnp.asarray(points)
+    targets = jnp.array([5, 150, 420, 599])
+
+    def fun(p):
+        return jnp.sum(lmm.distance(p, rings, [0, 300], scheme=scheme)[targets])
+
+    grad = jax.jit(jax.grad(fun))(x)
+    assert np.all(np.isfinite(grad))
+    direction = rng.standard_normal(points.shape)
+    h = 1e-5
+    fd = (fun(x + h * direction) - fun(x - h * direction)) / (2 * h)
+    assert abs(float(jnp.sum(grad * direction)) - float(fd)) <= 1e-4 * abs(float(fd))
+
+
+def test_gradient_is_finite_everywhere_including_sources(ellipsoid):
+    points, rings = ellipsoid
+    grad = jax.grad(lambda p: jnp.sum(lmm.distance(p, rings, [0, 1])))(jnp.asarray(points))
+    assert np.all(np.isfinite(grad))
+    assert np.linalg.norm(grad[0]) > 0  # moving a source moves every distance to it
+    # The distance of a source to itself is a constant.
+    at_source = jax.grad(lambda p: lmm.distance(p, rings, 0)[0])(jnp.asarray(points))
+    assert np.all(np.asarray(at_source) == 0)
+
+
+# --- invariance ---------------------------------------------------------------------------
+
+
+def test_rigid_motion_scale_order_and_dimension(ellipsoid, rng):
+    points, rings = ellipsoid
+    d = np.asarray(lmm.distance(points, rings, 3))
+    q, _ = np.linalg.qr(rng.standard_normal((3, 3)))
+    moved = 2.5 * points @ q.T + [10.0, -3.0, 1.0]
+    np.testing.assert_allclose(lmm.distance(moved, lmm.build_rings(moved), 3), 2.5 * d, rtol=1e-9)
+    perm = rng.permutation(len(points))
+    shuffled = points[perm]
+    d_perm = lmm.distance(shuffled, lmm.build_rings(shuffled), int(np.flatnonzero(perm == 3)[0]))
+    np.testing.assert_allclose(np.asarray(d_perm), d[perm], atol=1e-12)
+    high = lmm.embed(points, 7, seed=5)
+    np.testing.assert_allclose(lmm.distance(high, lmm.build_rings(high), 3), d, atol=1e-10)
+
+
+def test_float32(ellipsoid):
+    points, rings = ellipsoid
+    d32 = lmm.distance(points.astype(np.float32), rings, 0)
+    assert d32.dtype == jnp.float32
+    np.testing.assert_allclose(d32, lmm.distance(points, rings, 0), atol=1e-5)
+
+
+# --- bad input ----------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "sources, error, match",
+    [
+        (600, ValueError, r"\[0, 599\]"),
+        (-1, ValueError, "not wrapped"),
+        ([], ValueError, "empty"),
+        (1.0, TypeError, "integer"),
+        (np.array([], dtype=int), ValueError, "empty"),
+        ([0.5, 2], TypeError, "integer"),
+        (True, TypeError, "integer"),
+        (np.array([[0, 700]]), ValueError, "700"),
+    ],
+)
+def test_bad_sources(ellipsoid, sources, error, match):
+    points, rings = ellipsoid
+    with pytest.raises(error, match=match):
+        lmm.distance(points, rings, sources)
+
+
+def test_bad_options_and_points(ellipsoid):
+    points, rings = ellipsoid
+    with pytest.raises(ValueError, match="method"):
+        lmm.distance(points, rings, 0, method="dijkstra")
+    with pytest.raises(ValueError, match="scheme"):
+        lmm.distance(points, rings, 0, scheme="cubic")
+    bad = points.copy()
+    bad[4, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        lmm.distance(bad, rings, 0)
+    with pytest.raises(ValueError, match="rebuild"):
+        lmm.distance(points[:-1], rings, 0)
+    with pytest.raises(TypeError, match="concrete"):
+        jax.jit(lambda s: lmm.distance(points, rings, s))(0)
+    # Under jit a NaN cannot raise: the result is NaN and the solver does not run.
+    out = jax.jit(lambda p: lmm.distance(p, rings, 0))(jnp.asarray(bad))
+    assert np.all(np.isnan(out))
+
+
+def test_bad_path_input(ellipsoid, two_spheres):
+    points, rings = ellipsoid
+    d = lmm.distance(points, rings, 0)
+    with pytest.raises(ValueError, match="shape"):
+        lmm.geodesic_path(points, rings, d[:-1], 5)
+    with pytest.raises(ValueError, match="no zeros"):
+        lmm.geodesic_path(points, rings, d + 1, 5)
+    with pytest.raises(ValueError, match="start"):
+        lmm.geodesic_path(points, rings, d, 600)
+    with pytest.raises(ValueError, match="start"):
+        lmm.geodesic_path(points, rings, d, np.array([1.0, 0.0]))
+    with pytest.raises(ValueError, match="step"):
+        lmm.geodesic_path(points, rings, d, 5, step=-1.0)
+    with pytest.raises(ValueError, match="k must be"):
+        lmm.geodesic_path(points, rings, d, 5, k=3)
+    with pytest.raises(RuntimeError, match="max_steps"):
+        lmm.geodesic_path(points, rings, d, 5, max_steps=1)
+    far, far_rings = two_spheres
+    with pytest.raises(ValueError, match="not connected"):
+        lmm.geodesic_path(far, far_rings, lmm.distance(far, far_rings, 0), 400)

@@ -127,6 +127,39 @@ class Rings:
         """True when no ring is open (the sampled surface has no boundary)."""
         return self.n_boundary == 0
 
+    def pad(self, triangles: int, neighbors: int) -> Rings:
+        """The same rings padded to ``triangles`` ring slots and ``neighbors`` pattern slots.
+
+        Ring widths depend on the data, and every new width compiles the kernels again. When
+        rings are rebuilt inside an optimisation loop, padding each build to fixed widths (at
+        least the largest expected) lets the kernels compile once. Padding is exact: padded
+        slots follow the usual convention (the row's own index, masked off). Host only.
+        """
+        n, t_old, _ = self.triangles.shape
+        j_old = self.neighbors.shape[1]
+        for name, new, old in (("triangles", triangles, t_old), ("neighbors", neighbors, j_old)):
+            _validate.integer(name, new, old, sys.maxsize)
+        rows = np.arange(n, dtype=np.int32)[:, None]
+
+        def widen(a, width, fill):
+            a = np.asarray(a)
+            extra = np.broadcast_to(fill, (n, width - a.shape[1]) + a.shape[2:]).astype(a.dtype)
+            return jax.numpy.asarray(np.concatenate([a, extra], axis=1))
+
+        twin = np.asarray(self.twin).astype(np.int64)
+        twin = (twin // j_old) * neighbors + twin % j_old
+        own = rows * neighbors + np.arange(j_old, neighbors, dtype=np.int64)
+        return dataclasses.replace(
+            self,
+            triangles=widen(self.triangles, triangles, rows[:, :, None]),
+            triangle_mask=widen(self.triangle_mask, triangles, False),
+            triangle_slots=widen(self.triangle_slots, triangles, 0),
+            neighbors=widen(self.neighbors, neighbors, rows),
+            neighbor_mask=widen(self.neighbor_mask, neighbors, False),
+            twin=jax.numpy.asarray(np.concatenate([twin, own], axis=1).astype(np.int32)),
+            in_ring=widen(self.in_ring, neighbors, False),
+        )
+
     def stats(self) -> dict:
         """Ring statistics on the host: sizes, K used, boundary, repairs and symmetry."""
         tri_count = np.asarray(self.triangle_mask).sum(axis=1)

@@ -125,3 +125,31 @@ def test_non_orientable_surface_is_flagged():
     assert rings.stats()["orientation_conflicts"] > 0
     orientable = np.stack([np.cos(u), np.sin(u), v], axis=1)  # a cylinder, same parameters
     assert lmm.build_rings(orientable).stats()["orientation_conflicts"] == 0
+
+
+def test_padded_rings_give_the_same_results_and_compile_once(ellipsoid):
+    points, rings = ellipsoid
+    other = lmm.random_ellipsoid(600, seed=12)
+    widths = (rings.triangles.shape[1] + 3, rings.neighbors.shape[1] + 5)
+    padded = rings.pad(*widths)
+    assert padded.triangles.shape[1:] == (widths[0], 3) and padded.twin.shape[1] == widths[1]
+    for fun in (
+        lmm.area,
+        lmm.volume,
+        lambda p, r: lmm.mass_matrix(p, r).todense(),
+        lambda p, r: lmm.stiffness_matrix(p, r).todense(),
+        lambda p, r: lmm.distance(p, r, [0, 9]),
+    ):
+        np.testing.assert_allclose(fun(points, padded), fun(points, rings), rtol=1e-12, atol=1e-15)
+    traces = []
+
+    @jax.jit
+    def energy(p, r):
+        traces.append(1)
+        return lmm.area(p, r)
+
+    energy(points, padded)
+    energy(other, lmm.build_rings(other).pad(*widths))
+    assert len(traces) == 1
+    with pytest.raises(ValueError, match="triangles"):
+        rings.pad(1, widths[1])

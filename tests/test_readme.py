@@ -17,3 +17,6 @@ def test_readme_tour_runs(capsys):
     z = scope["z"]
     assert np.abs(np.asarray(scope["u"]) - z / 2).max() < 0.01
     assert "triangles_mean" in capsys.readouterr().out  # rings.stats() was printed
+    assert abs(float(scope["d"][scope["south"]]) / np.pi - 1) < 0.01
+    length = np.linalg.norm(np.diff(scope["path"], axis=0), axis=1).sum()
+    assert abs(length / np.pi - 1) < 1e-4

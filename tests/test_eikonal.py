@@ -256,3 +256,35 @@ def test_bad_path_input(ellipsoid, two_spheres):
     far, far_rings = two_spheres
     with pytest.raises(ValueError, match="not connected"):
         lmm.geodesic_path(far, far_rings, lmm.distance(far, far_rings, 0), 400)
+
+
+@pytest.mark.parametrize("scheme", ["circular", "planar"])
+def test_triangle_update_is_monotone_and_causal_at_obtuse_angles(scheme, rng):
+    from lmm_jax._eikonal import _Edges, _updates
+
+    # Triangles (i, j, k) with the opposite edge from (0, 0) to (1, 0) and x_i = (a, h): the
+    # angle at i is obtuse for small h.
+    m = 4000
+    a = jnp.asarray(rng.uniform(-0.5, 1.5, m))
+    h = jnp.asarray(rng.uniform(0.01, 1.0, m))
+    dj = rng.uniform(1.0, 2.0, m)
+    dk = dj + rng.uniform(-1.0, 1.0, m)  # |d_k - d_j| <= |x_k - x_j| = 1
+    values = jnp.asarray(np.concatenate([dj, dk]))
+    idx = jnp.arange(m)
+    geo = _Edges(
+        idx[:, None],
+        (idx + m)[:, None],
+        a[:, None],
+        h[:, None],
+        jnp.ones((m, 1)),
+        jnp.ones((m, 1), bool),
+    )
+    u = np.asarray(_updates(geo, values, idx, scheme)[:, 0])
+    up = np.asarray(_updates(geo, values.at[:m].add(1e-3), idx, scheme)[:, 0])
+    edge_j, edge_k = dj + np.hypot(a, h), dk + np.hypot(a - 1, h)
+    assert np.all(u <= np.minimum(edge_j, edge_k) + 1e-12)  # never worse than an edge update
+    # Causal: not below the values it depends on (both, unless it is an edge update).
+    by_edge = np.isclose(u, edge_j, rtol=0, atol=1e-12) | np.isclose(u, edge_k, rtol=0, atol=1e-12)
+    assert np.all((u >= np.maximum(dj, dk) - 1e-12) | by_edge)
+    assert np.any(~by_edge & (u < dj + np.hypot(a, h) - 1e-3))  # triangle updates happen
+    assert np.all(up >= u - 1e-12)  # monotone in the known values

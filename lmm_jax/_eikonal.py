@@ -248,7 +248,7 @@ def _sweep(g: _Edges, points, d, fixed, scheme: str, max_rounds: int):
     src = jnp.flatnonzero(fixed, size=fixed.shape[0], fill_value=0)
 
     def nearest(m, key):
-        return jnp.minimum(key, jnp.linalg.norm(points - points[src[m]], axis=1))
+        return jnp.minimum(key, d[src[m]] + jnp.linalg.norm(points - points[src[m]], axis=1))
 
     key = jax.lax.fori_loop(0, jnp.sum(fixed), nearest, jnp.full_like(d, jnp.inf))
 
@@ -268,9 +268,25 @@ def _sweep(g: _Edges, points, d, fixed, scheme: str, max_rounds: int):
     return d
 
 
-def _solve(points, rings: Rings, fixed, method: str, scheme: str) -> jax.Array:
+def _seeds(points, rings: Rings, marked, targets):
+    """The fixed points and their values: the marked source indices at 0, or, for source points
+    ``targets`` (m, n) off the cloud, the nearest cloud point and its ring neighbours at their
+    Euclidean distance to the nearest target (a differentiable function of ``points``)."""
+    if targets.shape[0] == 0:
+        return marked, jnp.zeros(points.shape[0], points.dtype)
+    nearest = jnp.argmin(jnp.sum((points[None] - targets[:, None]) ** 2, axis=-1), axis=1)
+    ring = jnp.where(rings.in_ring[nearest], rings.neighbors[nearest], nearest[:, None])
+    pairs = jnp.concatenate([nearest[:, None], ring], axis=1).reshape(-1)
+    # The minimum over all targets, so a point listed twice gets one value.
+    gap = points[pairs][:, None, :] - targets[None]
+    value = jnp.min(_safe_sqrt(jnp.sum(gap * gap, axis=-1), True), axis=1)
+    fixed = jnp.zeros(points.shape[0], bool).at[pairs].set(True)
+    return fixed, jnp.zeros(points.shape[0], points.dtype).at[pairs].set(value)
+
+
+def _solve(points, rings: Rings, fixed, d0, method: str, scheme: str) -> jax.Array:
     g = _edges(points, rings)
-    d = jnp.where(fixed, 0.0, jnp.inf).astype(points.dtype)
+    d = jnp.where(fixed, d0, jnp.inf).astype(points.dtype)
     if method == "fmm":
         d = _fmm(g, rings, d, fixed, scheme)
         # Exact up to ties and rounding; one pass over all points confirms it.
@@ -282,36 +298,36 @@ def _solve(points, rings: Rings, fixed, method: str, scheme: str) -> jax.Array:
 
 
 @functools.partial(jax.jit, static_argnames=("method", "scheme"))
-def _guarded_solve(points, rings: Rings, fixed, method: str, scheme: str) -> jax.Array:
+def _guarded_solve(points, rings: Rings, marked, targets, method: str, scheme: str):
     # Under jit a non-finite coordinate cannot raise; it must not reach the solver either.
-    return jax.lax.cond(
-        jnp.all(jnp.isfinite(points)),
-        lambda p: _solve(p, rings, fixed, method, scheme),
-        lambda p: jnp.full(p.shape[0], jnp.nan, p.dtype),
-        points,
-    )
+    def solve(p):
+        return _solve(p, rings, *_seeds(p, rings, marked, targets), method, scheme)
+
+    finite = jnp.all(jnp.isfinite(points))
+    return jax.lax.cond(finite, solve, lambda p: jnp.full(p.shape[0], jnp.nan, p.dtype), points)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _distance(method, scheme, points, rings, fixed):
-    return _guarded_solve(jax.lax.stop_gradient(points), rings, fixed, method, scheme)
+def _distance(method, scheme, points, rings, marked, targets):
+    return _guarded_solve(jax.lax.stop_gradient(points), rings, marked, targets, method, scheme)
 
 
-def _distance_fwd(method, scheme, points, rings, fixed):
-    d = _distance(method, scheme, points, rings, fixed)
-    return d, (points, rings, fixed, d)
+def _distance_fwd(method, scheme, points, rings, marked, targets):
+    d = _distance(method, scheme, points, rings, marked, targets)
+    return d, (points, rings, marked, targets, d)
 
 
 def _distance_bwd(method, scheme, res, g_d):
-    return _adjoint(scheme, *res, g_d), None, None
+    return _adjoint(scheme, *res, g_d), None, None, None
 
 
 @functools.partial(jax.jit, static_argnames=("scheme",))
-def _adjoint(scheme, points, rings, fixed, d, g_d):
+def _adjoint(scheme, points, rings, marked, targets, d, g_d):
     n = d.shape[0]
     rows = jnp.arange(n)
-    # The active triangle of every point at the solution; sources and unreachable points are
-    # constants (0 and inf).
+    fixed, _ = _seeds(points, rings, marked, targets)
+    # The active triangle of every point at the solution; fixed points are functions of the
+    # points alone (0 at source indices), unreachable ones constants (inf).
     best = jnp.argmin(_updates(_edges(points, rings), d, rows, scheme), axis=-1)
     live = ~fixed & jnp.isfinite(d)
     d0 = jnp.where(jnp.isfinite(d), d, 0.0)
@@ -320,10 +336,11 @@ def _adjoint(scheme, points, rings, fixed, d, g_d):
         g = _edges(p, rings)
         g = jax.tree.map(lambda x: jnp.take_along_axis(x, best[:, None], axis=1), g)
         values = jnp.where(jnp.isfinite(d), values, jnp.inf)
-        return jnp.where(live, _updates(g, values, rows, scheme)[:, 0], 0.0)
+        update = jnp.where(live, _updates(g, values, rows, scheme)[:, 0], 0.0)
+        return jnp.where(fixed, _seeds(p, rings, marked, targets)[1], update)
 
     _, pullback = jax.vjp(active, d0, points)
-    rhs = jnp.where(live, g_d, 0.0)
+    rhs = jnp.where(live | fixed, g_d, 0.0)
     tol = 1e3 * jnp.finfo(d.dtype).eps
 
     # (I - A)^T lam = rhs by its Neumann series, exact once it has run down every upwind chain.
@@ -340,21 +357,31 @@ def _adjoint(scheme, points, rings, fixed, d, g_d):
 _distance.defvjp(_distance_fwd, _distance_bwd)
 
 
-def _source_mask(sources, n_points: int) -> np.ndarray:
+def _sources(sources, points, rings: Rings) -> tuple[np.ndarray, jax.Array]:
+    """``(marked, targets)``: a mask of source indices, or source points ``(m, n)``."""
+    n_points = rings.n_points
     if isinstance(sources, jax.core.Tracer):
         raise TypeError(
-            "sources must be concrete point indices (they fix the shape of the problem); "
-            "pass them as Python ints or a NumPy array, not a traced value"
+            "sources must be concrete point indices or points (they fix the shape of the "
+            "problem); pass them as Python ints or NumPy arrays, not a traced value"
         )
     arr = np.asarray(sources)
     if arr.size == 0:
         raise ValueError("sources is empty; give at least one point index")
+    none = jnp.zeros((0, rings.dim), points.dtype)
+    if np.issubdtype(arr.dtype, np.floating) and arr.shape[-1:] == (rings.dim,) and arr.ndim <= 2:
+        targets = arr.reshape(-1, rings.dim)
+        if not np.isfinite(targets).all():
+            raise ValueError("source points must be finite")
+        if not isinstance(points, jax.core.Tracer):
+            _check_on_surface(np.asarray(points), rings, targets)
+        return np.zeros(n_points, bool), jnp.asarray(targets, points.dtype)
     if arr.dtype == np.bool_ or not (
         np.issubdtype(arr.dtype, np.integer) or isinstance(sources, numbers.Integral)
     ):
         raise TypeError(
-            f"sources must be integer point indices (an int or a sequence of ints), got "
-            f"{sources!r} with dtype {arr.dtype}"
+            f"sources must be integer point indices (an int or a sequence of ints) or source "
+            f"points of shape (m, {rings.dim}), got {sources!r} with dtype {arr.dtype}"
         )
     arr = arr.reshape(-1)
     bad = (arr < 0) | (arr >= n_points)
@@ -365,7 +392,23 @@ def _source_mask(sources, n_points: int) -> np.ndarray:
         )
     mask = np.zeros(n_points, bool)
     mask[arr] = True
-    return mask
+    return mask, none
+
+
+def _check_on_surface(points: np.ndarray, rings: Rings, targets: np.ndarray) -> None:
+    """A source point must lie within the first ring of its nearest cloud point."""
+    gap = np.linalg.norm(points[None] - targets[:, None], axis=-1)
+    nearest = np.argmin(gap, axis=1)
+    tri = np.asarray(rings.triangles)[nearest]
+    reach = np.linalg.norm(points[tri[..., 1]] - points[tri[..., 0]], axis=-1)
+    reach = np.where(np.asarray(rings.triangle_mask)[nearest], reach, 0).max(axis=1)
+    far = gap[np.arange(len(targets)), nearest] > reach
+    if far.any():
+        m = int(np.flatnonzero(far)[0])
+        raise ValueError(
+            f"source point {m} is {gap[m, nearest[m]]:.3g} from the nearest cloud point, farther "
+            f"than its ring reaches ({reach[m]:.3g}); source points must lie on the sampled surface"
+        )
 
 
 def distance(
@@ -384,8 +427,11 @@ def distance(
             a moved copy).
         rings: connectivity from :func:`build_rings`.
         sources: point indices where ``d = 0``: an int, or a non-empty sequence or integer array
-            (duplicates are fine). Concrete host values, validated here; negative or out-of-range
-            indices are an error (not wrapped around).
+            (duplicates are fine); negative or out-of-range indices are an error (not wrapped
+            around). Or source points on the surface, a float array ``(n,)`` or ``(m, n)``: the
+            nearest cloud point and its ring neighbours start at their Euclidean distance to
+            the nearest source point (differentiable in ``points``; the source points are not
+            differentiated). Concrete host values, validated here.
         method: ``"parallel"`` (the default: the fast iterative method, parallel updates of the
             active band near the front; fastest as measured in ``benchmarks/eikonal.py`` and the
             variant for accelerators), ``"fmm"`` (fast marching with a tournament-tree queue) or
@@ -412,5 +458,5 @@ def distance(
     if scheme not in _SCHEMES:
         raise ValueError(f"scheme must be one of {tuple(_SCHEMES)}, got {scheme!r}")
     points = _validate.kernel_points(points, rings)
-    fixed = jnp.asarray(_source_mask(sources, rings.n_points))
-    return _distance(method, scheme, points, rings, fixed)
+    marked, targets = _sources(sources, points, rings)
+    return _distance(method, scheme, points, rings, jnp.asarray(marked), targets)

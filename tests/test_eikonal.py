@@ -98,6 +98,32 @@ def test_several_sources(ellipsoid):
     assert np.mean(np.minimum(one, two) - both) < 3e-3
 
 
+def test_source_points_on_the_surface(sphere4k, rng):
+    points, rings, source, _ = sphere4k
+    y = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])
+    d = np.asarray(lmm.distance(points, rings, y))
+    exact = np.arccos(np.clip(points @ y, -1, 1))
+    assert np.mean(np.abs(d - exact)) < 0.005  # measured 0.0038, as for a source index
+    # A source point at a cloud point is that point as a source index.
+    np.testing.assert_allclose(
+        lmm.distance(points, rings, points[source]), lmm.distance(points, rings, source), atol=1e-13
+    )
+    # Two source points: no farther than either alone.
+    both = np.asarray(lmm.distance(points, rings, np.stack([y, -y])))
+    assert np.all(both <= d + 1e-12) and np.all(both <= np.pi / 2 + 0.01)
+
+    x = jnp.asarray(points)
+    targets = jnp.array([10, 500, 2000])
+
+    def fun(p):
+        return jnp.sum(jax.jit(lambda q: lmm.distance(q, rings, y))(p)[targets])
+
+    grad = jax.grad(fun)(x)
+    direction = rng.standard_normal(points.shape)
+    fd = (fun(x + 1e-5 * direction) - fun(x - 1e-5 * direction)) / 2e-5
+    assert abs(float(jnp.sum(grad * direction)) - float(fd)) <= 1e-4 * abs(float(fd))
+
+
 def test_other_component_is_at_infinity(two_spheres):
     points, rings = two_spheres
     assert rings.n_components == 2
@@ -223,6 +249,10 @@ def test_bad_options_and_points(ellipsoid):
         lmm.distance(points, rings, 0, method="dijkstra")
     with pytest.raises(ValueError, match="scheme"):
         lmm.distance(points, rings, 0, scheme="cubic")
+    with pytest.raises(ValueError, match="on the sampled surface"):
+        lmm.distance(points, rings, np.array([0.0, 0.0, 3.0]))
+    with pytest.raises(ValueError, match="finite"):
+        lmm.distance(points, rings, np.array([np.nan, 0.0, 0.6]))
     bad = points.copy()
     bad[4, 1] = np.nan
     with pytest.raises(ValueError, match="NaN"):

@@ -159,6 +159,9 @@ def spot(*, return_faces: bool = False):
         points = np.asarray(data["points"], dtype=np.float64)
         if not return_faces:
             return points
-        return points, data["faces"].astype(np.int64), float(data["mesh_area"]), float(
-            data["mesh_volume"]
+        return (
+            points,
+            data["faces"].astype(np.int64),
+            float(data["mesh_area"]),
+            float(data["mesh_volume"]),
         )

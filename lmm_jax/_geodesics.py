@@ -2,13 +2,17 @@
 
 From the current point the path steps against the surface gradient of the distance, so it
 solves ``dX/ds = -grad_M d``. As in the paper the path is not restricted to cloud points: at each
-step a local PCA frame and a moving-least-squares (MLS) fit of both the surface,
-``z(x, y)`` with ``n - 2`` normal components, and the distance ``d(x, y)`` give the gradient and
-the next point on the fitted surface. Departures from the paper, both for accuracy: the step is a
-fixed fraction of the ring spacing instead of the exit point of the local first ring, and it is a
-midpoint (second-order Runge-Kutta) step within the chart, so the polyline's chord deficit falls
-like the step squared. This runs on the host (NumPy/SciPy): a path is a short sequence of small
-least-squares fits, not a kernel over the cloud, and it is not differentiated.
+step a local PCA frame and moving-least-squares (MLS) fits of the surface, ``z(x, y)`` with
+``n - 2`` normal components, and of the distance ``d(x, y)`` give the gradient and the next point
+on the fitted surface. Departures from the paper, all for accuracy (measured on its Table 2):
+the step is a fixed fraction of the ring spacing instead of the exit point of the local first
+ring, and a midpoint (second-order Runge-Kutta) step within the chart, so the polyline's chord
+deficit falls like the step squared; the distance is fitted over a wider, smoothly weighted
+neighbourhood than the surface, because the upwind distance map has first-order errors that
+vary from point to point, which a narrow fit turns into a wandering path (on i.i.d. random
+spheres in R^10 a 12-neighbour fit of both misses pi by up to 0.11%, this by at most 0.035%).
+This runs on the host (NumPy/SciPy): a path is a short sequence of small least-squares fits, not
+a kernel over the cloud, and it is not differentiated.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from ._rings import Rings
 
 __all__ = ["geodesic_path"]
 
-_WIDTH = 4.0  # Gaussian weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
+_WIDTH = 4.0  # surface fit weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
 
 
 def _quadratic_basis(uv: np.ndarray) -> np.ndarray:
@@ -40,12 +44,18 @@ def _basis_derivatives(uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
-class _Chart:
-    """The MLS fit around one path point: a PCA frame and quadratic fits of the surface's
-    normal offsets and of the distance, weighted by a Gaussian of the neighbours' distance."""
+def _wendland(q: np.ndarray) -> np.ndarray:
+    """A smooth weight with compact support: neighbours enter and leave the fit continuously."""
+    return np.where(q < 1, (1 - q) ** 4 * (4 * q + 1), 0.0)
 
-    def __init__(self, centre, neighbours, values):
-        rel = neighbours - centre
+
+class _Chart:
+    """The MLS fit around one path point: a PCA frame and a quadratic fit of the surface's
+    normal offsets ``z(x, y)`` from the ``k`` nearest neighbours, and a quadratic fit of the
+    distance ``d(x, y)`` from all points within ``radius``."""
+
+    def __init__(self, centre, near, far, far_values, radius):
+        rel = near - centre
         cov = (rel - rel.mean(axis=0)).T @ (rel - rel.mean(axis=0))
         _, vecs = np.linalg.eigh(cov)
         self.centre = centre
@@ -53,11 +63,17 @@ class _Chart:
         self.normal = vecs[:, ::-1][:, 2:]  # (n, n - 2)
         uv = rel @ self.tangent
         r2 = np.sum(uv * uv, axis=1)
-        weights = np.sqrt(np.exp(-_WIDTH * r2 / r2.max()))
-        basis = _quadratic_basis(uv) * weights[:, None]
-        rhs = np.concatenate([rel @ self.normal, values[:, None]], axis=1) * weights[:, None]
-        coef, *_ = np.linalg.lstsq(basis, rhs, rcond=None)
-        self.z, self.d = coef[:, :-1], coef[:, -1]  # (6, n - 2), (6,)
+        weights = np.sqrt(np.exp(-_WIDTH * r2 / r2.max()))[:, None]
+        self.z = np.linalg.lstsq(
+            _quadratic_basis(uv) * weights, rel @ self.normal * weights, rcond=None
+        )[0]  # (6, n - 2)
+        # The distance map carries first-order errors that vary on the scale of the spacing, so
+        # its gradient is only as good as the averaging: a wider, smoothly weighted fit (the
+        # surface fit stays narrow, where a quadratic is accurate).
+        rel = far - centre
+        weights = np.sqrt(_wendland(np.linalg.norm(rel, axis=1) / radius))
+        basis = _quadratic_basis(rel @ self.tangent) * weights[:, None]
+        self.d = np.linalg.lstsq(basis, far_values * weights, rcond=None)[0]  # (6,)
 
     def point(self, uv: np.ndarray) -> np.ndarray:
         return self.centre + self.tangent @ uv + self.normal @ (_quadratic_basis(uv) @ self.z)
@@ -81,6 +97,7 @@ def geodesic_path(
     *,
     step: float | None = None,
     k: int = 12,
+    radius: float | None = None,
     max_steps: int | None = None,
 ) -> np.ndarray:
     """Trace a geodesic from ``start`` back to the source of a distance map (eq. 28).
@@ -90,8 +107,9 @@ def geodesic_path(
         rings: their rings (for the shape check and the default step).
         distance: ``(N,)`` distance map, e.g. from :func:`distance`; its zeros are the sources.
         start: a point index, or an ``(n,)`` point on (or near) the sampled surface.
-        step: step length along the surface; default half the mean ring edge length.
-        k: neighbours in each MLS fit (at least 6 for the quadratic fits).
+        step: step length along the surface; default half the mean ring edge length ``h``.
+        k: neighbours in the MLS fit of the surface (at least 6 for a quadratic).
+        radius: support of the MLS fit of the distance (a Wendland weight); default ``3 h``.
         max_steps: a bound on the number of steps; default four times the start's distance in
             steps, plus 100.
 
@@ -132,14 +150,14 @@ def geodesic_path(
             )
     tree = cKDTree(pts)
     reachable = np.isfinite(dist)
-    if step is None:
-        tri = np.asarray(rings.triangles)
-        mask = np.asarray(rings.triangle_mask)
-        step = 0.5 * float(
-            np.linalg.norm(pts[tri[..., 1]] - pts[tri[..., 0]], axis=-1)[mask].mean()
-        )
-    if not (isinstance(step, numbers.Real) and np.isfinite(step) and step > 0):
-        raise ValueError(f"step must be a positive length, got {step!r}")
+    tri = np.asarray(rings.triangles)
+    mask = np.asarray(rings.triangle_mask)
+    edge = float(np.linalg.norm(pts[tri[..., 1]] - pts[tri[..., 0]], axis=-1)[mask].mean())
+    step = 0.5 * edge if step is None else step
+    radius = 3.0 * edge if radius is None else radius
+    for name, value in (("step", step), ("radius", radius)):
+        if not (isinstance(value, numbers.Real) and np.isfinite(value) and value > 0):
+            raise ValueError(f"{name} must be a positive length, got {value!r}")
     source_tree = cKDTree(pts[sources])
     d_start = dist[tree.query(current, k=1)[1]]
     if max_steps is None:
@@ -150,15 +168,19 @@ def geodesic_path(
         if gap <= step:
             path.append(pts[sources[nearest]])
             return np.asarray(path)
-        _, idx = tree.query(current, k=k)
-        idx = idx[reachable[idx]]
-        if idx.size < 6:
-            raise ValueError(f"fewer than 6 of the {k} neighbours of the path are reachable")
-        chart = _Chart(current, pts[idx], dist[idx])
+        _, near = tree.query(current, k=k)
+        far = np.asarray(tree.query_ball_point(current, radius), dtype=np.int64)
+        far = far[reachable[far]]
+        if far.size < 6:
+            raise ValueError(
+                f"fewer than 6 reachable points within radius={radius:.3g} of the path; "
+                "raise radius"
+            )
+        chart = _Chart(current, pts[near], pts[far], dist[far], radius)
         half = 0.5 * step * chart.descent(np.zeros(2))
         uv = step * chart.descent(half)
         if not np.any(uv):  # a flat spot of the fitted distance: go to the lowest neighbour
-            uv = (pts[idx[np.argmin(dist[idx])]] - current) @ chart.tangent
+            uv = (pts[far[np.argmin(dist[far])]] - current) @ chart.tangent
         current = chart.point(uv)
         path.append(current)
     raise RuntimeError(

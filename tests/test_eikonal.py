@@ -156,7 +156,7 @@ def test_random_sphere_path_in_r10_within_a_tenth_of_a_percent():
     rings = lmm.build_rings(points)
     d = lmm.distance(points, rings, 16002)
     length = _path_length(lmm.geodesic_path(points, rings, d, 16003))
-    assert abs(length / np.pi - 1) < 1e-3  # measured 0.0069% (seed 0), 0.0138% (seed 1)
+    assert abs(length / np.pi - 1) < 1e-3  # measured 0.0069%, 0.0138%, 0.0327% (seeds 0, 1, 2)
 
 
 def test_path_from_a_point_off_the_cloud(ico10):
@@ -281,6 +281,10 @@ def test_bad_path_input(ellipsoid, two_spheres):
         lmm.geodesic_path(points, rings, d, 5, step=-1.0)
     with pytest.raises(ValueError, match="k must be"):
         lmm.geodesic_path(points, rings, d, 5, k=3)
+    with pytest.raises(ValueError, match="radius"):
+        lmm.geodesic_path(points, rings, d, 5, radius=0.0)
+    with pytest.raises(ValueError, match="raise radius"):
+        lmm.geodesic_path(points, rings, d, 5, radius=1e-6)
     with pytest.raises(RuntimeError, match="max_steps"):
         lmm.geodesic_path(points, rings, d, 5, max_steps=1)
     far, far_rings = two_spheres

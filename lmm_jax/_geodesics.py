@@ -10,7 +10,14 @@ ring, and a midpoint (second-order Runge-Kutta) step within the chart, so the po
 deficit falls like the step squared; the distance is fitted over a wider, smoothly weighted
 neighbourhood than the surface, because the upwind distance map has first-order errors that
 vary from point to point, which a narrow fit turns into a wandering path (on i.i.d. random
-spheres in R^10 a 12-neighbour fit of both misses pi by up to 0.11%, this by at most 0.035%).
+spheres in R^10 a 12-neighbour fit of both misses pi by up to 0.11%). Where a smooth fit cannot
+represent the distance, at its kinks, the path does not follow the fit: within the fit's reach
+of the source (a cone) it heads straight for the source, and where the fitted gradient is well
+below 1 (the cut locus: the antipode of a sphere's source, the ridge along a symmetric shape,
+where the fit would lead along the ridge) it goes straight on while that descends, or else
+towards the neighbour of steepest descent. Measured: pi within 0.015% on the paper's spheres and
+0.011% on random spheres in R^10; from the tail of spot (on its symmetry plane) 0.12% against
+7% when following the fit.
 This runs on the host (NumPy/SciPy): a path is a short sequence of small least-squares fits, not
 a kernel over the cloud, and it is not differentiated.
 """
@@ -27,6 +34,7 @@ from ._rings import Rings
 
 __all__ = ["geodesic_path"]
 
+_KINK = 0.9  # |grad d| of the fit below this: it straddles a kink of d (a ridge, a peak)
 _WIDTH = 4.0  # surface fit weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
 
 
@@ -78,15 +86,28 @@ class _Chart:
     def point(self, uv: np.ndarray) -> np.ndarray:
         return self.centre + self.tangent @ uv + self.normal @ (_quadratic_basis(uv) @ self.z)
 
-    def descent(self, uv: np.ndarray) -> np.ndarray:
-        """``-G^{-1} grad d`` at ``uv``: the negative surface gradient in chart coordinates,
-        scaled to unit length in the surface metric ``G`` (zero where the gradient vanishes)."""
+    def metric(self, uv: np.ndarray) -> np.ndarray:
         bx, by = _basis_derivatives(uv)
         zx, zy = bx @ self.z, by @ self.z
-        metric = np.array([[1 + zx @ zx, zx @ zy], [zx @ zy, 1 + zy @ zy]])
+        return np.array([[1 + zx @ zx, zx @ zy], [zx @ zy, 1 + zy @ zy]])
+
+    def unit(self, uv: np.ndarray) -> np.ndarray:
+        """``uv`` scaled to unit length in the surface metric at the centre."""
+        return uv / np.sqrt(uv @ self.metric(np.zeros(2)) @ uv)
+
+    def gradient(self) -> np.ndarray:
+        """``(d_x, d_y)`` of the fitted distance at the chart's centre."""
+        return self.d[1:3]
+
+    def descent(self, uv: np.ndarray) -> tuple[np.ndarray, float]:
+        """``-G^{-1} grad d`` at ``uv`` in chart coordinates, scaled to unit length in the
+        surface metric ``G``, and ``|grad_M d|`` (1 for a distance, less where the fit
+        straddles a kink of it)."""
+        bx, by = _basis_derivatives(uv)
+        metric = self.metric(uv)
         direction = -np.linalg.solve(metric, np.array([bx @ self.d, by @ self.d]))
-        size = np.sqrt(max(direction @ metric @ direction, 0.0))
-        return direction / size if size > 0 else direction
+        size = float(np.sqrt(max(direction @ metric @ direction, 0.0)))
+        return (direction / size if size > 0 else direction), size
 
 
 def geodesic_path(
@@ -177,10 +198,26 @@ def geodesic_path(
                 "raise radius"
             )
         chart = _Chart(current, pts[near], pts[far], dist[far], radius)
-        half = 0.5 * step * chart.descent(np.zeros(2))
-        uv = step * chart.descent(half)
-        if not np.any(uv):  # a flat spot of the fitted distance: go to the lowest neighbour
-            uv = (pts[far[np.argmin(dist[far])]] - current) @ chart.tangent
+        direction, slope = chart.descent(np.zeros(2))
+        if gap <= radius:
+            # Within the fit's reach of the source the distance is a cone, which a quadratic
+            # fits badly; the geodesic is nearly straight there: head for the source.
+            uv = chart.unit((pts[sources[nearest]] - current) @ chart.tangent)
+        elif slope > _KINK:
+            uv = chart.descent(0.5 * step * direction)[0]  # the midpoint rule
+        else:
+            # The fit straddles a kink of the distance, its cut locus (the far side of a
+            # sphere, the ridge along a symmetric shape), where it is unreliable and on a
+            # ridge points along it. Keep going straight while that still descends, else leave
+            # down the steepest side, towards the neighbour of steepest descent.
+            ahead = (current - path[-2]) @ chart.tangent if len(path) > 1 else np.zeros(2)
+            if ahead @ chart.gradient() < 0:
+                uv = chart.unit(ahead)
+            else:
+                span = np.maximum(np.linalg.norm(pts[far] - current, axis=1), 0.5 * step)
+                down = far[np.argmin((dist[far] - chart.d[0]) / span)]
+                uv = chart.unit((pts[down] - current) @ chart.tangent)
+        uv = step * uv
         current = chart.point(uv)
         path.append(current)
     raise RuntimeError(

@@ -159,6 +159,21 @@ def test_random_sphere_path_in_r10_within_a_tenth_of_a_percent():
     assert abs(length / np.pi - 1) < 1e-3  # measured 0.0069%, 0.0138%, 0.0327% (seeds 0, 1, 2)
 
 
+def test_path_from_the_cut_locus_of_a_real_shape():
+    # Spot's tail tip and the bottom of a hoof: the start lies on the shape's symmetry plane,
+    # a ridge of the distance map that a path following the fitted gradient would ride.
+    points = lmm.spot()
+    rings = lmm.build_rings(points)
+    source, start = int(np.argmin(points[:, 2])), int(np.argmax(points[:, 2]))
+    d = lmm.distance(points, rings, source)
+    path = lmm.geodesic_path(points, rings, d, start)
+    # The exact polyhedral geodesic on spot's mesh is 2.0116 (libigl's exact_geodesic); the
+    # path measured 0.12% longer.
+    assert abs(_path_length(path) / 2.0116 - 1) < 0.005
+    steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
+    assert steps.max() < 1.2 * np.median(steps)
+
+
 def test_path_from_a_point_off_the_cloud(ico10):
     points, rings = ico10
     d = lmm.distance(points, rings, int(np.argmax(points[:, 2])))

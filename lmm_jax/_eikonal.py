@@ -94,18 +94,15 @@ def _planar(dj, dk, a, h, length):
 def _circular(dj, dk, a, h, length):
     """A circular wave: the virtual point source ``s`` at distances ``d_j, d_k`` from ``x_j, x_k``
     beyond the edge, and ``d_i = |x_i - s|`` if the ray from ``s`` to ``x_i`` crosses the edge
-    (upwind); otherwise the edge updates. Exact for a point source in a flat triangle, where the
-    plane wave's linear interpolation along the edge overestimates."""
+    (upwind), else ``inf`` (the edge updates apply). Exact for a point source in a flat
+    triangle, where the plane wave's linear interpolation along the edge overestimates."""
     sx = (dj * dj - dk * dk + length * length) / (2 * length)
     sy2 = dj * dj - sx * sx
     meet = sy2 > (jnp.finfo(dj.dtype).eps * length) ** 2
     sy = _safe_sqrt(sy2, meet)
     cross = sx + (a - sx) * sy / jnp.where(meet, sy + h, 1.0)
     upwind = meet & (cross >= 0) & (cross <= length)
-    value = _safe_sqrt((a - sx) ** 2 + (h + sy) ** 2, upwind)
-    edge_j = dj + _safe_sqrt(a * a + h * h, True)
-    edge_k = dk + _safe_sqrt((a - length) ** 2 + h * h, True)
-    return jnp.where(upwind, value, jnp.minimum(edge_j, edge_k))
+    return jnp.where(upwind, _safe_sqrt((a - sx) ** 2 + (h + sy) ** 2, upwind), jnp.inf)
 
 
 _SCHEMES = {"circular": _circular, "planar": _planar}
@@ -123,7 +120,7 @@ def _updates(g: _Edges, values: jax.Array, rows, scheme: str, known=None) -> jax
     both = fj & fk
     length_safe = jnp.where(g.valid[rows], length, 1.0)
     tri = _SCHEMES[scheme](jnp.where(both, dj, 0.0), jnp.where(both, dk, 1.0), a, h, length_safe)
-    # One side unknown: the edge update from the other vertex.
+    # The edge updates: the front passes a vertex (and the only update when one is unknown).
     edge_j = jnp.where(fj, dj, 0.0) + _safe_sqrt(a * a + h * h, True)
     edge_k = jnp.where(fk, dk, 0.0) + _safe_sqrt((a - length) ** 2 + h * h, True)
     # Causality: a triangle update is never below the values it comes from (it can be at an

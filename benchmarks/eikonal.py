@@ -1331,25 +1331,9 @@ def main(argv=None) -> int:
     sections = base.run_sections(steps)
     total = time.perf_counter() - t_start
 
-    v = info["versions"]
     cmd = "python benchmarks/eikonal.py" + (" --quick" if args.quick else "")
-    header = [
-        "# lmm_jax benchmarks: Eikonal distance and geodesic paths (issue 4)",
-        "",
-        f"Command: `{cmd}`; {info['date']}; total {total / 60:.1f} min.",
-        "",
-        f"Machine: {info['cpu']}, {info['cores']} cores ({info['affinity']} usable), "
-        f"{info['memory_gib']} GiB RAM; {info['platform']}; Python {info['python']}; "
-        f"JAX backend {info['jax_backend']}, x64 {'on' if info['x64'] else 'off'}.",
-        "",
-        "Versions: "
-        + ", ".join(f"{k} {val}" for k, val in v.items())
-        + f"; lmm_jax git {info['git_commit']}.",
-        "",
-        "Section times: " + ", ".join(f"{s['key']} {s['seconds']:.0f} s" for s in sections) + ".",
-        "",
-        goals_summary(sections),
-    ]
+    title = "lmm_jax benchmarks: Eikonal distance and geodesic paths (issue 4)"
+    header = base.report_header(title, cmd, info, total, sections) + ["", goals_summary(sections)]
     meta = {"command": cmd, "quick": args.quick, "total_seconds": total, "machine": info}
     meta |= {"pp3d_cloud_call": PP3D_CLOUD, "pp3d_mesh_call": PP3D_MESH, "exact_call": IGL_EXACT}
     base.write_report(args.out, "issue4", header, sections, meta)

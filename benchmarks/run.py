@@ -874,6 +874,27 @@ def run_sections(steps) -> list[dict]:
     return sections
 
 
+def report_header(
+    title: str, cmd: str, info: dict, total: float, sections: list[dict]
+) -> list[str]:
+    """The first lines of a report: title, command, machine, versions, section times."""
+    return [
+        f"# {title}",
+        "",
+        f"Command: `{cmd}`; {info['date']}; total {total / 60:.1f} min.",
+        "",
+        f"Machine: {info['cpu']}, {info['cores']} cores ({info['affinity']} usable), "
+        f"{info['memory_gib']} GiB RAM; {info['platform']}; Python {info['python']}; "
+        f"JAX backend {info['jax_backend']}, x64 {'on' if info['x64'] else 'off'}.",
+        "",
+        "Versions: "
+        + ", ".join(f"{k} {val}" for k, val in info["versions"].items())
+        + f"; lmm_jax git {info['git_commit']}.",
+        "",
+        "Section times: " + ", ".join(f"{s['key']} {s['seconds']:.0f} s" for s in sections) + ".",
+    ]
+
+
 def write_report(out: Path, stem: str, header: list[str], sections: list[dict], meta: dict):
     """Print the markdown report; write it and the raw numbers to ``out/stem.{md,json}``."""
     md = "\n\n".join(["\n".join(header)] + [s["markdown"] for s in sections]) + "\n"
@@ -918,22 +939,9 @@ def main(argv=None) -> int:
     sections = run_sections(steps)
     total = time.perf_counter() - t_start
 
-    v = info["versions"]
-    header = [
-        "# lmm_jax benchmarks: area, volume, speed (issue 2)",
-        "",
-        f"Command: `python benchmarks/run.py{' --quick' if args.quick else ''}`; "
-        f"{info['date']}; total {total / 60:.1f} min.",
-        "",
-        f"Machine: {info['cpu']}, {info['cores']} cores ({info['affinity']} usable), "
-        f"{info['memory_gib']} GiB RAM; {info['platform']}; Python {info['python']}; "
-        f"JAX backend {info['jax_backend']}, x64 {'on' if info['x64'] else 'off'}.",
-        "",
-        "Versions: "
-        + ", ".join(f"{k} {val}" for k, val in v.items())
-        + f"; lmm_jax git {info['git_commit']}.",
-    ]
     command = " ".join(["python", "benchmarks/run.py"] + (["--quick"] if args.quick else []))
+    title = "lmm_jax benchmarks: area, volume, speed (issue 2)"
+    header = report_header(title, command, info, total, sections)
     meta = {"command": command, "quick": args.quick, "total_seconds": total, "machine": info}
     write_report(args.out, "issue2", header, sections, {**meta, "robust_laplacian_call": RL_CALL})
     return 0

@@ -1025,23 +1025,9 @@ def main(argv=None) -> int:
     sections = base.run_sections(steps)
     total = time.perf_counter() - t_start
 
-    v = info["versions"]
     cmd = "python benchmarks/spectrum.py" + (" --quick" if args.quick else "")
-    header = [
-        "# lmm_jax benchmarks: Laplace-Beltrami spectrum (issue 3)",
-        "",
-        f"Command: `{cmd}`; {info['date']}; total {total / 60:.1f} min.",
-        "",
-        f"Machine: {info['cpu']}, {info['cores']} cores ({info['affinity']} usable), "
-        f"{info['memory_gib']} GiB RAM; {info['platform']}; Python {info['python']}; "
-        f"JAX backend {info['jax_backend']}, x64 {'on' if info['x64'] else 'off'}.",
-        "",
-        "Versions: "
-        + ", ".join(f"{k} {val}" for k, val in v.items())
-        + f"; lmm_jax git {info['git_commit']}.",
-        "",
-        "Section times: " + ", ".join(f"{s['key']} {s['seconds']:.0f} s" for s in sections) + ".",
-    ]
+    title = "lmm_jax benchmarks: Laplace-Beltrami spectrum (issue 3)"
+    header = base.report_header(title, cmd, info, total, sections)
     meta = {"command": cmd, "quick": args.quick, "total_seconds": total, "machine": info}
     meta |= {"robust_laplacian_call": RL_CALL, "reference_eigensolver": EIGSH_CALL}
     base.write_report(args.out, "issue3", header, sections, meta)

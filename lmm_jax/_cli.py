@@ -384,11 +384,8 @@ def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
     for i, value in enumerate(values):
         print(f"{i:7d} {value:.10g}")
     if args.out:
-        if Path(args.out).suffix.lower() == ".npz":
-            np.savez(args.out, eigenvalues=values, eigenvectors=vectors, points=points)
-        else:
-            _write_table(args.out, "index,eigenvalue", np.arange(len(values)), values)
-        progress.say(f"wrote {args.out}")
+        arrays = dict(eigenvalues=values, eigenvectors=vectors, points=points)
+        _save(args.out, progress, arrays, "index,eigenvalue", values)
     if args.plot:
         with progress.step(f"plotting {args.plot}"):
             _plot_fields(
@@ -398,6 +395,15 @@ def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
                 f"Laplace-Beltrami eigenfunctions of {Path(args.file).name}",
             )
     return 0
+
+
+def _save(path: str, progress: _Progress, arrays: dict, header: str, values) -> None:
+    """``--out``: all ``arrays`` to .npz, or one row per value (``header``) to .csv."""
+    if Path(path).suffix.lower() == ".npz":
+        np.savez(path, **arrays)
+    else:
+        _write_table(path, header, np.arange(len(values)), values)
+    progress.say(f"wrote {path}")
 
 
 def _check_sources(sources: list[int], n_pts: int) -> None:
@@ -434,11 +440,8 @@ def _distance(args: argparse.Namespace, progress: _Progress) -> int:
         # inf: no ring path from any source (another component of the cloud).
         _row("unreachable", f"{np.count_nonzero(~reached)} points (distance inf)")
     if args.out:
-        if Path(args.out).suffix.lower() == ".npz":
-            np.savez(args.out, distance=dist, points=points, sources=np.asarray(sources))
-        else:
-            _write_table(args.out, "index,distance", np.arange(len(dist)), dist)
-        progress.say(f"wrote {args.out}")
+        arrays = dict(distance=dist, points=points, sources=np.asarray(sources))
+        _save(args.out, progress, arrays, "index,distance", dist)
     if args.plot:
         with progress.step(f"plotting {args.plot}"):
             _plot_fields(

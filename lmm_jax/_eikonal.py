@@ -445,10 +445,11 @@ def distance(
         ``ValueError``; under ``jit`` (where values cannot raise) the result is all NaN and the
         solver is not run.
 
-    Differentiable with respect to ``points`` (``jax.grad``, ``jax.vjp``) by implicit
-    differentiation of the converged equations, with finite gradients everywhere, the sources
-    included; ``sources`` and ``rings`` are not differentiated. Works under ``jax.jit``; each
-    solve is a ``lax.while_loop`` with fixed shapes.
+    Differentiable with respect to ``points`` in reverse mode (``jax.grad``, ``jax.vjp``; a
+    custom VJP, so not ``jax.jvp``) by implicit differentiation of the converged equations, with
+    finite gradients everywhere, the sources included; ``sources`` and ``rings`` are not
+    differentiated. Works under ``jax.jit`` and compiles once per cloud size and ring widths;
+    each solve is a ``lax.while_loop`` with fixed shapes.
     """
     if method not in DISTANCE_METHODS:
         raise ValueError(f"method must be one of {DISTANCE_METHODS}, got {method!r}")

@@ -19,7 +19,6 @@ subprocesses of this script (``--worker``), as in ``run.py``, whose helpers this
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import os
 import sys
@@ -33,15 +32,9 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 
 
-def _load_run():
-    """``benchmarks/run.py`` as a module (its helpers: tables, machine info, memory)."""
-    spec = importlib.util.spec_from_file_location("lmm_bench_run", HERE / "run.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+sys.path.insert(0, str(HERE))
+import run as base  # noqa: E402  (benchmarks/run.py: tables, machine info, memory, workers)
 
-
-base = _load_run()
 md_table, short_error, Footnotes = base.md_table, base.short_error, base.Footnotes
 maxrss_mib, vm_hwm_mib = base.maxrss_mib, base.vm_hwm_mib
 DATA, SHAPES = base.DATA, base.SHAPES
@@ -581,13 +574,9 @@ def section_accuracy(quick: bool, out_dir: Path) -> dict:
 
 
 def plot_accuracy(raw, out_dir: Path) -> str:
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:
-        return f"No plot: matplotlib is not available ({exc})."
+    plt = base.pyplot()
+    if plt is None:
+        return "No plot: matplotlib is not available."
     styles = {
         "circular": ("ours, circular (default)", "o-"),
         "planar": ("ours, planar", "s--"),

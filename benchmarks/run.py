@@ -874,6 +874,18 @@ def run_sections(steps) -> list[dict]:
     return sections
 
 
+def pyplot():
+    """``matplotlib.pyplot`` on the Agg backend, or None when matplotlib is missing."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+    except ImportError:
+        return None
+    return plt
+
+
 def report_header(
     title: str, cmd: str, info: dict, total: float, sections: list[dict]
 ) -> list[str]:

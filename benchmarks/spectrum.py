@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import importlib.util
 import json
 import os
 import sys
@@ -34,15 +33,9 @@ HERE = Path(__file__).resolve().parent
 REPO = HERE.parent
 
 
-def _load_run():
-    """``benchmarks/run.py`` as a module (its helpers: tables, machine info, memory)."""
-    spec = importlib.util.spec_from_file_location("lmm_bench_run", HERE / "run.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+sys.path.insert(0, str(HERE))
+import run as base  # noqa: E402  (benchmarks/run.py: tables, machine info, memory, workers)
 
-
-base = _load_run()
 md_table, short_error, Footnotes = base.md_table, base.short_error, base.Footnotes
 maxrss_mib, vm_hwm_mib, atomic_write = base.maxrss_mib, base.vm_hwm_mib, base.atomic_write
 DATA, SHAPES, RANDOM_SEED = base.DATA, base.SHAPES, base.RANDOM_SEED
@@ -461,16 +454,12 @@ def section_random(quick: bool, out_dir: Path) -> dict:
 
 def plot_random(raw: list, out_dir: Path) -> str:
     """Log-log E_max (lambda = 20) against N; returns a markdown line about the figure."""
-    try:
-        import matplotlib
-
-        matplotlib.use("Agg")
-        import matplotlib.pyplot as plt
-    except ImportError as exc:
-        return f"No plot: matplotlib is not available ({exc})."
+    plt = base.pyplot()
+    if plt is None:
+        return "No plot: matplotlib is not available."
     styles = {
         "ours": ("ours (defaults)", "o-"),
-        "ours_select": ('ours, symmetrize="average"', "s--"),
+        "ours_select": ('ours, symmetrize="select"', "s--"),
         "ours_consistent": ("ours, lumped=False", "^:"),
         "rl": ("robust_laplacian", "D-"),
     }

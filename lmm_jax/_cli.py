@@ -458,24 +458,23 @@ def _distance(args: argparse.Namespace, progress: _Progress) -> int:
 # Command line
 
 
-def _positive_int(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a positive integer, got {text!r}") from err
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"must be a positive integer, got {value}")
-    return value
+def _integer(low: int, what: str, rule: str):
+    """An argparse type: an integer of at least ``low`` (``rule`` says so when it is not)."""
+
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError as err:
+            raise argparse.ArgumentTypeError(f"expected {what}, got {text!r}") from err
+        if value < low:
+            raise argparse.ArgumentTypeError(f"{rule}, got {value}")
+        return value
+
+    return parse
 
 
-def _index(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(f"expected a point index, got {text!r}") from err
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"point indices start at 0, got {value}")
-    return value
+_positive_int = _integer(1, "a positive integer", "must be a positive integer")
+_index = _integer(0, "a point index", "point indices start at 0")
 
 
 def _columns(text: str) -> list[int]:

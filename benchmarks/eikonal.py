@@ -36,6 +36,7 @@ sys.path.insert(0, str(HERE))
 import run as base  # noqa: E402  (benchmarks/run.py: tables, machine info, memory, workers)
 
 md_table, short_error, Footnotes = base.md_table, base.short_error, base.Footnotes
+timed, fmt_s, ratio = base.timed, base.fmt_s, base.ratio
 maxrss_mib, vm_hwm_mib = base.maxrss_mib, base.vm_hwm_mib
 DATA, SHAPES = base.DATA, base.SHAPES
 
@@ -83,14 +84,6 @@ IGL_EXACT = "igl.exact_geodesic(V, F, VS=[source], VT=arange(N))"
 # Helpers
 
 
-def fmt_s(x) -> str:
-    return "-" if x is None else f"{x:.2f}"
-
-
-def ratio(a, b) -> str:
-    return "-" if a is None or b is None else f"{a / b:.2f}"
-
-
 def sci(x) -> str:
     return base.fmt(x, lambda v: f"{v:.2e}")
 
@@ -110,16 +103,6 @@ def default_method() -> str:
 
 def versions() -> dict:
     return {d: base.version(d) for d in ("potpourri3d", "libigl", "matplotlib")}
-
-
-def timed(fn, *args, **kwargs):
-    """``(fn(*args, **kwargs), seconds)``, or ``(error text, seconds)`` if ``fn`` raises."""
-    t0 = time.perf_counter()
-    try:
-        out = fn(*args, **kwargs)
-    except Exception as exc:  # noqa: BLE001 - recorded in the table
-        out = short_error(exc)
-    return out, time.perf_counter() - t0
 
 
 def our_distance(points, rings, source, **kw) -> np.ndarray:

@@ -716,15 +716,7 @@ def section_speed(quick: bool) -> dict:
             raw.append({"n": n, "ours": mine, "rl": theirs})
             print(f"  speed n={n}: ours {mine}, rl {theirs}", file=sys.stderr)
 
-    def t(r, i, key="total_s"):
-        return r["calls"][i][key] if "calls" in r else None
-
-    def fmt_s(x):
-        return "-" if x is None else f"{x:.2f}"
-
-    def ratio(a, b):
-        return "-" if a is None or b is None else f"{a / b:.2f}"
-
+    t = call_s
     rows, per_point, mem_rows = [], [], []
     for r in raw:
         o, th = r["ours"], r["rl"]
@@ -872,6 +864,29 @@ def run_sections(steps) -> list[dict]:
         print(f"[{key}] done in {sec['seconds']:.1f} s", file=sys.stderr, flush=True)
         sections.append(sec)
     return sections
+
+
+def timed(fn, *args, **kwargs):
+    """``(fn(*args, **kwargs), seconds)``, or ``(error text, seconds)`` if ``fn`` raises."""
+    t0 = time.perf_counter()
+    try:
+        out = fn(*args, **kwargs)
+    except Exception as exc:  # noqa: BLE001 - recorded in the table
+        out = short_error(exc)
+    return out, time.perf_counter() - t0
+
+
+def call_s(r: dict, i: int, key: str = "total_s"):
+    """Seconds of call ``i`` of a worker result, or None if the worker failed."""
+    return r["calls"][i][key] if "calls" in r else None
+
+
+def fmt_s(x) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def ratio(a, b) -> str:
+    return "-" if a is None or b is None else f"{a / b:.2f}"
 
 
 def pyplot():

@@ -36,7 +36,12 @@ REPO = HERE.parent
 sys.path.insert(0, str(HERE))
 import run as base  # noqa: E402  (benchmarks/run.py: tables, machine info, memory, workers)
 
-md_table, short_error, Footnotes = base.md_table, base.short_error, base.Footnotes
+md_table, short_error, Footnotes, timed = (
+    base.md_table,
+    base.short_error,
+    base.Footnotes,
+    base.timed,
+)
 maxrss_mib, vm_hwm_mib, atomic_write = base.maxrss_mib, base.vm_hwm_mib, base.atomic_write
 DATA, SHAPES, RANDOM_SEED = base.DATA, base.SHAPES, base.RANDOM_SEED
 
@@ -127,16 +132,6 @@ def gen_eigsh(stiff, mass, k: int, *, vectors: bool = False):
     return (vals[order], out[1][:, order]) if vectors else vals[order]
 
 
-def attempt(fn, *args, **kwargs):
-    """``(fn(*args, **kwargs), seconds)``, or ``(error text, seconds)`` if ``fn`` raises."""
-    t0 = time.perf_counter()
-    try:
-        out = fn(*args, **kwargs)
-    except Exception as exc:  # noqa: BLE001 - recorded in the table
-        out = short_error(exc)
-    return out, time.perf_counter() - t0
-
-
 def ours_vals(points, rings, k: int, **kw) -> np.ndarray:
     import lmm_jax as lmm
 
@@ -167,7 +162,7 @@ def igl_vals(points, faces, k: int) -> dict:
     }
     out = {}
     for name in IGL_MASS:
-        out[name], out[f"{name}_s"] = attempt(
+        out[name], out[f"{name}_s"] = timed(
             lambda t=types[name]: gen_eigsh(stiff, igl.massmatrix(v, f, t), k)
         )
     return out
@@ -221,8 +216,8 @@ def section_fig4(quick: bool) -> dict:
         rings = lmm.build_rings(p)
         r: dict = {"nu": nu, "n": len(p), "rings": rings.stats(), "vals": {}, "seconds": {}}
         for key, kw in (("ours_consistent", {"lumped": False}), ("ours_lumped", {"lumped": True})):
-            r["vals"][key], r["seconds"][key] = attempt(ours_vals, p, rings, SPHERE_K, **kw)
-        r["vals"]["rl"], r["seconds"]["rl"] = attempt(rl_vals, p, SPHERE_K)
+            r["vals"][key], r["seconds"][key] = timed(ours_vals, p, rings, SPHERE_K, **kw)
+        r["vals"]["rl"], r["seconds"]["rl"] = timed(rl_vals, p, SPHERE_K)
         fem = igl_vals(p, faces, SPHERE_K)
         for name in IGL_MASS:
             r["vals"][f"igl_{name}"], r["seconds"][f"igl_{name}"] = fem[name], fem[f"{name}_s"]
@@ -372,8 +367,8 @@ def section_random(quick: bool, out_dir: Path) -> dict:
         rings = lmm.build_rings(p)
         r: dict = {"n": n, "seed": RANDOM_SEED, "rings": rings.stats(), "vals": {}, "seconds": {}}
         for key, _, kw in RANDOM_METHODS:
-            r["vals"][key], r["seconds"][key] = attempt(ours_vals, p, rings, RANDOM_K, **kw)
-        r["vals"]["rl"], r["seconds"]["rl"] = attempt(rl_vals, p, RANDOM_K)
+            r["vals"][key], r["seconds"][key] = timed(ours_vals, p, rings, RANDOM_K, **kw)
+        r["vals"]["rl"], r["seconds"]["rl"] = timed(rl_vals, p, RANDOM_K)
         r["emax"] = {
             key: ({str(m): e_max(v, m) for m in (1, 2, 3, 4)} if isinstance(v, np.ndarray) else v)
             for key, v in r["vals"].items()
@@ -526,8 +521,8 @@ def section_hemi_torus() -> dict:
     assert len(exact) == HEMI_K
     hemi = {"n": len(p), "seed": HEMI_SEED, "rings": rings.stats(), "exact": exact.tolist()}
     for key, kw in OURS_VARIANTS:
-        hemi[key], hemi[f"{key}_s"] = attempt(ours_vals, p, rings, HEMI_K, **kw)
-    hemi["rl"], hemi["rl_s"] = attempt(rl_vals, p, HEMI_K)
+        hemi[key], hemi[f"{key}_s"] = timed(ours_vals, p, rings, HEMI_K, **kw)
+    hemi["rl"], hemi["rl_s"] = timed(rl_vals, p, HEMI_K)
     raw["hemisphere"] = hemi
     cases.append(("hemisphere", hemi, exact, tuple(k for k, _ in OURS_VARIANTS) + ("rl",)))
 
@@ -536,7 +531,7 @@ def section_hemi_torus() -> dict:
     exact = torus_exact(TORUS_K)
     torus = {"m": TORUS_M, "n": len(p), "rings": rings.stats(), "exact": exact.tolist()}
     for key, kw in OURS_VARIANTS:
-        torus[key], torus[f"{key}_s"] = attempt(ours_vals, p, rings, TORUS_K, **kw)
+        torus[key], torus[f"{key}_s"] = timed(ours_vals, p, rings, TORUS_K, **kw)
     torus["rl"] = "robust_laplacian takes points in R^3 only (the flat torus is in R^4)"
     raw["flat_torus"] = torus
     cases.append(("flat_torus", torus, exact, tuple(k for k, _ in OURS_VARIANTS)))
@@ -621,8 +616,8 @@ def section_shapes(data_dir: Path) -> dict:
             if rings is None:
                 r["vals"][key] = r["rings"]
                 continue
-            r["vals"][key], r["seconds"][key] = attempt(ours_vals, p, rings, SHAPE_K, **kw)
-        r["vals"]["rl"], r["seconds"]["rl"] = attempt(rl_vals, p, SHAPE_K)
+            r["vals"][key], r["seconds"][key] = timed(ours_vals, p, rings, SHAPE_K, **kw)
+        r["vals"]["rl"], r["seconds"]["rl"] = timed(rl_vals, p, SHAPE_K)
         fem = igl_vals(p, faces, SHAPE_K)
         for m in IGL_MASS:
             r["vals"][f"igl_{m}"], r["seconds"][f"igl_{m}"] = fem[m], fem[f"{m}_s"]
@@ -843,15 +838,7 @@ def section_speed(quick: bool) -> dict:
         print(f"  speed rl n={n}: {theirs.get('calls', theirs)}", file=sys.stderr, flush=True)
     raw = {"n": n, "k": SPEED_K, "ours": mine, "rl": theirs}
 
-    def t(r, i, key="total_s"):
-        return r["calls"][i][key] if "calls" in r else None
-
-    def fmt_s(x):
-        return "-" if x is None else f"{x:.2f}"
-
-    def ratio(a, b):
-        return "-" if a is None or b is None else f"{a / b:.2f}"
-
+    t, fmt_s, ratio = base.call_s, base.fmt_s, base.ratio
     rows = []
     for label, i in (("cold", 0), ("warm", 1)):
         rows.append(

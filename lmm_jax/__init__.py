@@ -24,6 +24,7 @@ from ._pde import heat, poisson
 from ._rings import (
     REPAIR_ON_NORMAL,
     REPAIR_ORIENTATION,
+    REPAIR_PCA_FRAME,
     REPAIR_TIE,
     REPAIR_UNCERTIFIED,
     Rings,
@@ -40,6 +41,7 @@ __all__ = [
     "REPAIR_UNCERTIFIED",
     "REPAIR_ORIENTATION",
     "REPAIR_ON_NORMAL",
+    "REPAIR_PCA_FRAME",
     "TriangleGeometry",
     "triangle_geometry",
     "gradient",

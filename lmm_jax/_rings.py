@@ -53,6 +53,7 @@ __all__ = [
     "REPAIR_UNCERTIFIED",
     "REPAIR_ORIENTATION",
     "REPAIR_ON_NORMAL",
+    "REPAIR_PCA_FRAME",
 ]
 
 # Bits of ``Rings.repairs``.
@@ -60,6 +61,7 @@ REPAIR_TIE = 1  # a cocircular tie in the ring was decided by the global rule
 REPAIR_UNCERTIFIED = 2  # not certified at the largest K: a farther point could change the ring
 REPAIR_ORIENTATION = 4  # lists a shared triangle against a neighbour (non-orientable or folded)
 REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out of the ring
+REPAIR_PCA_FRAME = 16  # open in the plane of the given normal, closed in the PCA plane
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
@@ -86,7 +88,8 @@ class Rings:
     Attributes:
         triangles: ``(N, T, 3)`` ring triangles ``(i, j, k)`` of point ``i``, counter-clockwise
             in the oriented tangent frame, consistently across the cloud (outward on a closed
-            surface in R^3). Padding is ``(i, i, i)``.
+            surface in R^3; on an open one, positive signed volume about its centroid). Padding
+            is ``(i, i, i)``.
         triangle_mask: ``(N, T)`` bool, true for real triangles.
         triangle_slots: ``(N, T, 2)`` the slots of ``j`` and ``k`` in ``neighbors[i]``.
         neighbors: ``(N, J)`` the union pattern: ``j`` with ``j`` in ring(i) or ``i`` in
@@ -98,7 +101,8 @@ class Rings:
             reverse).
         boundary: ``(N,)`` bool, true where the ring is open (a boundary point).
         repairs: ``(N,)`` uint8 bitmask of what construction had to decide or repair:
-            ``REPAIR_TIE``, ``REPAIR_UNCERTIFIED``, ``REPAIR_ORIENTATION``, ``REPAIR_ON_NORMAL``.
+            ``REPAIR_TIE``, ``REPAIR_UNCERTIFIED``, ``REPAIR_ORIENTATION``, ``REPAIR_ON_NORMAL``,
+            ``REPAIR_PCA_FRAME``.
         k: ``(N,)`` int32 neighbours used per point.
         knn: ``(N, k_pca)`` the PCA neighbourhood of each point (for PCA normals).
         n_points, dim: the cloud's shape ``(N, n)``; static under ``jit``.
@@ -183,6 +187,7 @@ class Rings:
             "uncertified": int(np.count_nonzero(repairs & REPAIR_UNCERTIFIED)),
             "orientation_conflicts": int(np.count_nonzero(repairs & REPAIR_ORIENTATION)),
             "on_normal": int(np.count_nonzero(repairs & REPAIR_ON_NORMAL)),
+            "pca_frame": int(np.count_nonzero(repairs & REPAIR_PCA_FRAME)),
             "one_sided_edges": float(one_sided.sum() / max(mask.sum(), 1)),
         }
 
@@ -215,6 +220,16 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     return evecs[:, :, [-1, -2]].copy()
 
 
+def _normal_frames(normals: np.ndarray) -> np.ndarray:
+    """``(N, 3, 2)`` orthonormal tangent bases perpendicular to given normals (any sign)."""
+    unit = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    # Cross with the coordinate axis least aligned with the normal: never near-parallel.
+    axis = np.eye(3)[np.argmin(np.abs(unit), axis=1)]
+    e1 = np.cross(unit, axis)
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    return np.stack([e1, np.cross(unit, e1)], axis=-1)
+
+
 def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``|sum_t B_t| / sum_t |B_t|`` over each ring's triangle bivectors ``B_t = e1 ^ e2``.
 
@@ -237,7 +252,7 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
     return np.linalg.norm(total, axis=(1, 2)) / np.maximum(each, 1e-300)
 
 
-def _orient_rings(tris: np.ndarray, mask: np.ndarray, n_pts: int, flatness: np.ndarray):
+def _orient_rings(tris, mask, n_pts: int, flatness, frames_oriented: bool = False):
     """Choose each ring's orientation so that rings sharing a triangle traverse it alike.
 
     Rings come out counter-clockwise in their own PCA frame, whose sign is arbitrary. Two rings
@@ -245,9 +260,11 @@ def _orient_rings(tris: np.ndarray, mask: np.ndarray, n_pts: int, flatness: np.n
     combinatorial test that, unlike comparing PCA frames of nearest neighbours, does not couple
     the two sides of a thin part. The relative signs are propagated along a spanning tree of
     the "shares a triangle" graph, with path products by pointer jumping (no sequential
-    traversal). Works in any ambient dimension. Returns ``(flip, conflict)`` bool masks:
-    rings to reverse, and rings that still disagree with a neighbour (non-orientable surface or
-    inconsistent rings).
+    traversal). Works in any ambient dimension. With ``frames_oriented`` (frames from
+    given normals, which are usually oriented already) the rings are left as they are when
+    that disagrees less than the propagated choice. Returns ``(flip, conflict, labels)``:
+    rings to reverse, rings that still disagree with a neighbour (non-orientable surface or
+    inconsistent rings), and the connected component of each point.
     """
     t = tris[mask].astype(np.int64)  # (E, 3) with the owner first
     owner = t[:, 0]
@@ -295,6 +312,8 @@ def _orient_rings(tris: np.ndarray, mask: np.ndarray, n_pts: int, flatness: np.n
         pred = pred[pred]
     sign = sign[:n_pts]
     bad = sign[a] * sign[b] * rel < 0
+    if frames_oriented and np.count_nonzero(rel < 0) <= np.count_nonzero(bad):
+        sign, bad = np.ones(n_pts), rel < 0
     conflict = np.zeros(n_pts, bool)
     conflict[a[bad]] = True
     conflict[b[bad]] = True
@@ -430,6 +449,55 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
     return verts.T, count, is_open, tie, reach <= r_out, on_normal.any(axis=0), reach
 
 
+def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, verbose):
+    """Rings of the points ``todo`` with adaptive K (see the module docstring).
+
+    Starts from the ``k0`` nearest neighbours in ``idx`` and doubles K where a ring is not
+    certain, up to ``k_max``. Returns per-row arrays for ``todo``: ring vertices (padded with
+    -1), count, open, tie, certified, on-normal and the K used.
+    """
+    m_rows = todo.size
+    verts = np.full((m_rows, k0), -1, np.int64)
+    count = np.zeros(m_rows, np.int64)
+    is_open, tie, certified, on_normal = (np.zeros(m_rows, bool) for _ in range(4))
+    k_used = np.full(m_rows, k0, np.int64)
+    reach = np.zeros(m_rows)
+    rows = np.arange(m_rows)  # the rows of ``todo`` still being worked on
+    kk = k0
+    nb = idx[todo, 1 : k0 + 1]
+    r_out = dist[todo, k0 + 1] if k0 + 1 < dist.shape[1] else np.full(m_rows, np.inf)
+    while True:
+        out = _local_rings(pts, frames, todo[rows], nb, r_out, priority)
+        width = out[0].shape[1]
+        if width > verts.shape[1]:
+            verts = np.pad(verts, ((0, 0), (0, width - verts.shape[1])), constant_values=-1)
+        verts[rows] = -1
+        verts[rows, :width] = out[0]
+        count[rows], is_open[rows], certified[rows], reach[rows] = out[1], out[2], out[4], out[6]
+        tie[rows] |= out[3]
+        on_normal[rows] |= out[5]
+        k_used[rows] = kk
+        redo = rows[~certified[rows]]
+        if verbose:
+            print(
+                f"build_rings: K={kk}: {redo.size} of {rows.size} rings not certain",
+                file=sys.stderr,
+            )
+        if kk >= k_max or redo.size == 0:
+            return verts, count, is_open, tie, certified, on_normal, k_used
+        # Grow K where the ring is not certain. Adding points never brings back a neighbour the
+        # hull step dropped, and a point beyond the ring's reach cannot change it, so the next
+        # round needs only the current ring and the new neighbours within reach.
+        k_prev, kk, rows = kk, min(2 * kk, k_max), redo
+        q = min(kk + 2, pts.shape[0])
+        d2, i2 = tree.query(pts[todo[rows]], k=q, workers=-1)
+        near = d2[:, k_prev + 1 : kk + 1] < reach[rows, None]
+        new = np.where(near, i2[:, k_prev + 1 : kk + 1], -1)
+        nb = np.concatenate([verts[rows, : max(int(count[rows].max()), 1)], new], axis=1)
+        nb = nb[:, (nb >= 0).any(axis=0)]
+        r_out = d2[:, kk + 1] if kk + 1 < q else np.full(rows.size, np.inf)
+
+
 # --------------------------------------------------------------------------------------------
 # Assembly
 
@@ -459,11 +527,15 @@ def _reverse(tris, mask, flip):
     return out
 
 
-def _outward(points, tris, mask, boundary, labels):
-    """Flip closed components in R^3 whose ring triangles enclose negative volume."""
+def _outward(points, tris, mask, labels):
+    """Flip the components in R^3 whose ring triangles enclose negative volume.
+
+    For a closed component this is the outward orientation. A component with a boundary
+    encloses nothing, but the same rule (positive signed volume about its centroid) still
+    fixes its orientation deterministically, e.g. for a closed surface with a few open rings.
+    """
     if points.shape[1] != 3:
         return tris
-    comp_closed = np.bincount(labels, weights=boundary, minlength=labels.max() + 1) == 0
     centre = np.stack([np.bincount(labels, weights=points[:, d]) for d in range(3)], 1)
     centre /= np.bincount(labels)[:, None]
     owner = labels[tris[:, :, 0][mask]]
@@ -474,7 +546,7 @@ def _outward(points, tris, mask, boundary, labels):
         + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
     )
     vol = np.bincount(owner, weights=det, minlength=centre.shape[0])
-    return _reverse(tris, mask, (comp_closed & (vol < 0))[labels])
+    return _reverse(tris, mask, (vol < 0)[labels])
 
 
 def _sorted_unique(keys: np.ndarray) -> np.ndarray:
@@ -521,6 +593,7 @@ def build_rings(
     *,
     k_pca: int | None = None,
     k_max: int | None = None,
+    normals=None,
     verbose: bool = False,
 ) -> Rings:
     """Build the first rings of a point cloud (paper section 2.1, eq. 1-2).
@@ -534,6 +607,10 @@ def build_rings(
         k_pca: neighbours of the PCA tangent estimate (eq. 1); default ``min(12, N - 1)``, or
             ``k`` when ``k`` is given.
         k_max: cap of the adaptive K; default ``min(96, N - 1)``.
+        normals: optional ``(N, 3)`` normals of a cloud in R^3 (e.g. from a scanner, or a mesh's
+            vertex normals), used for the tangent planes instead of the PCA estimate (eq. 1);
+            length and sign are ignored. Where a part of the surface is thinner than the
+            sampling, PCA tilts towards the far side and given normals are more accurate.
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
@@ -583,56 +660,47 @@ def build_rings(
             f"twin at distance 0 (first: {_validate._first_bad(dup_rows)}); remove them first, "
             "e.g. points = np.unique(points, axis=0)"
         )
-    frames = _pca_frames(pts, idx[:, : kp + 1])
+    if normals is None:
+        frames = _pca_frames(pts, idx[:, : kp + 1])
+    else:
+        given = _validate.host_normals(normals, pts.shape)[order]
+        frames = _normal_frames(given)
 
-    verts = np.full((n_pts, k0), -1, np.int64)
-    count = np.zeros(n_pts, np.int64)
-    is_open = np.zeros(n_pts, bool)
-    tie = np.zeros(n_pts, bool)
-    certified = np.zeros(n_pts, bool)
-    on_normal = np.zeros(n_pts, bool)
-    k_used = np.full(n_pts, k0, np.int64)
-    reach = np.zeros(n_pts)
-    todo = np.arange(n_pts)
-    kk = k0
-    nb = idx[:, 1 : k0 + 1]
-    r_out = dist[:, k0 + 1] if k0 + 1 < n_query else np.full(n_pts, np.inf)
-    while True:
-        out = _local_rings(pts, frames, todo, nb, r_out, order)
+    rows = np.arange(n_pts)
+    verts, count, is_open, tie, certified, on_normal, k_used = _adaptive_rings(
+        pts, frames, tree, dist, idx, rows, k0, k_max, order, verbose
+    )
+    pca_frame = np.zeros(n_pts, bool)
+    if normals is not None and is_open.any():
+        # A given normal can be a poor projection plane at a sharp tip, where every neighbour
+        # lies on one side of it and the projected ring opens; retry those in the PCA frame
+        # and keep the rings that close.
+        redo = rows[is_open]
+        pca = _pca_frames(pts, idx[redo, : kp + 1])
+        # Keep the given normal's side: e1 x e2 of the normal frames is the normal.
+        turned = np.einsum("md,md->m", np.cross(pca[:, :, 0], pca[:, :, 1]), given[redo]) < 0
+        frames[redo] = np.where(turned[:, None, None], pca[:, :, ::-1], pca)
+        out = _adaptive_rings(pts, frames, tree, dist, idx, redo, k0, k_max, order, verbose)
+        keep = ~out[2]
+        redo = redo[keep]
         width = out[0].shape[1]
         if width > verts.shape[1]:
             verts = np.pad(verts, ((0, 0), (0, width - verts.shape[1])), constant_values=-1)
-        verts[todo] = -1
-        verts[todo, :width] = out[0]
-        count[todo], is_open[todo], certified[todo], reach[todo] = out[1], out[2], out[4], out[6]
-        tie[todo] |= out[3]
-        on_normal[todo] |= out[5]
-        k_used[todo] = kk
-        redo = todo[~certified[todo]]
-        if verbose:
-            print(
-                f"build_rings: K={kk}: {redo.size} of {todo.size} rings not certain",
-                file=sys.stderr,
-            )
-        if kk >= k_max or redo.size == 0:
-            break
-        # Grow K where the ring is not certain. Adding points never brings back a neighbour the
-        # hull step dropped, and a point beyond the ring's reach cannot change it, so the next
-        # round needs only the current ring and the new neighbours within reach.
-        k_prev, kk, todo = kk, min(2 * kk, k_max), redo
-        q = min(kk + 2, n_pts)
-        d2, i2 = tree.query(pts[todo], k=q, workers=-1)
-        near = d2[:, k_prev + 1 : kk + 1] < reach[todo, None]
-        new = np.where(near, i2[:, k_prev + 1 : kk + 1], -1)
-        nb = np.concatenate([verts[todo, : max(int(count[todo].max()), 1)], new], axis=1)
-        nb = nb[:, (nb >= 0).any(axis=0)]
-        r_out = d2[:, kk + 1] if kk + 1 < q else np.full(todo.size, np.inf)
+        verts[redo] = -1
+        verts[redo, :width] = out[0][keep]
+        for full, part in zip(
+            (count, is_open, tie, certified, on_normal, k_used), out[1:], strict=True
+        ):
+            full[redo] = part[keep]
+        pca_frame[redo] = True
 
     width = max(int(count.max()), 1)
     tris, mask = _triangles_from_rings(verts[:, :width], count, is_open)
-    flip, conflict, labels = _orient_rings(tris, mask, n_pts, _ring_flatness(pts, tris, mask))
+    flip, conflict, labels = _orient_rings(
+        tris, mask, n_pts, _ring_flatness(pts, tris, mask), frames_oriented=normals is not None
+    )
     tris = _reverse(tris, mask, flip)
-    tris = _outward(pts, tris, mask, is_open, labels)
+    tris = _outward(pts, tris, mask, labels)
     neighbors, nmask, twin, in_ring, slots = _pattern(tris, mask, n_pts)
     rows = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
     ring_graph = sp.coo_matrix((np.ones(rows.size), (rows, neighbors[nmask])), (n_pts, n_pts))
@@ -643,6 +711,7 @@ def build_rings(
         + (~certified & ~is_open) * REPAIR_UNCERTIFIED
         + conflict * REPAIR_ORIENTATION
         + on_normal * REPAIR_ON_NORMAL
+        + pca_frame * REPAIR_PCA_FRAME
     ).astype(np.uint8)
     # Back from leaf order to the caller's order: rows move, and so do index values.
     inv = np.empty_like(order)

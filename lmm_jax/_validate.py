@@ -65,6 +65,30 @@ def host_points(points) -> np.ndarray:
     return arr
 
 
+def host_normals(normals, shape: tuple[int, int]) -> np.ndarray:
+    """Validate normals given to the host construction; returns float64 ``(N, 3)``."""
+    arr = np.asarray(normals)
+    check_dtype("normals", arr.dtype, allow_int=True)
+    if shape[1] != 3:
+        raise ValueError(
+            f"normals define a tangent plane only in R^3, but points are in R^{shape[1]}; "
+            "leave normals=None to estimate the planes by PCA"
+        )
+    if arr.shape != shape:
+        raise ValueError(f"normals must have the points' shape {shape}, got {arr.shape}")
+    arr = arr.astype(np.float64, copy=False)
+    length = np.linalg.norm(arr, axis=1)
+    bad = ~np.isfinite(length) | (
+        length <= 1e-12 * np.max(length, initial=0.0, where=np.isfinite(length))
+    )
+    if bad.any():
+        raise ValueError(
+            f"normals has {np.count_nonzero(bad)} rows that are zero, NaN or infinite "
+            f"(first: {_first_bad(bad)}); give every point a finite nonzero normal"
+        )
+    return arr
+
+
 def integer(name: str, value, low: int, high: int) -> int:
     """An integer argument in ``[low, high]``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):

@@ -186,3 +186,43 @@ def test_cylinder_grid_tiles_exactly():
     assert rings.n_boundary == 2 * m and rings.stats()["one_sided_edges"] == 0.0
     cells = m * (rows - 1) * (2 * np.sin(np.pi / m)) * (height / (rows - 1))
     assert float(lmm.area(points, rings)) == pytest.approx(cells, rel=1e-9)
+
+
+def _ellipsoid_area(a, b, c):
+    """Surface area of the ellipsoid with semi-axes a >= b >= c (Legendre's formula)."""
+    from scipy.special import ellipeinc, ellipkinc
+
+    phi = np.arccos(c / a)
+    m = a * a * (b * b - c * c) / (b * b * (a * a - c * c))
+    e, f = ellipeinc(phi, m), ellipkinc(phi, m)
+    return 2 * np.pi * c * c + 2 * np.pi * a * b / np.sin(phi) * (
+        e * np.sin(phi) ** 2 + f * np.cos(phi) ** 2
+    )
+
+
+def test_given_normals_resolve_a_thin_shape():
+    # A pancake 0.1 thick sampled at a spacing of about 0.03: near the rim both faces fall in
+    # each neighbourhood, PCA planes tilt and rings open or cross to the far face. The exact
+    # normals give closed rings and the known area and volume.
+    axes = (1.0, 0.7, 0.05)
+    points = lmm.random_ellipsoid(4000, axes=axes, seed=3)
+    normals = points / np.square(axes)
+    area, volume = _ellipsoid_area(*axes), 4 / 3 * np.pi * np.prod(axes)
+    assert lmm.build_rings(points).n_boundary > 50
+    rings = lmm.build_rings(points, normals=normals)
+    assert rings.closed
+    assert abs(float(lmm.area(points, rings)) / area - 1) < 0.01
+    assert abs(float(lmm.volume(points, rings)) / volume - 1) < 0.025
+    # Only the planes come from the normals: their length and sign do not matter.
+    signs = np.where(np.arange(len(points)) % 3, 2.0, -0.5)[:, None]
+    flipped = lmm.build_rings(points, normals=normals * signs)
+    assert abs(float(lmm.area(points, flipped)) - float(lmm.area(points, rings))) < 1e-12
+    assert abs(float(lmm.volume(points, flipped)) / volume - 1) < 0.025
+
+
+def test_given_exact_normals_match_pca_on_a_sphere():
+    points = lmm.random_sphere(4000, seed=2)
+    pca = float(lmm.area(points, lmm.build_rings(points)))
+    given = float(lmm.area(points, lmm.build_rings(points, normals=points)))
+    assert abs(given / (4 * np.pi) - 1) < 0.003
+    assert abs(given - pca) / pca < 1e-3

@@ -96,6 +96,27 @@ def test_duplicate_points_rejected(cloud):
         lmm.build_rings(points)
 
 
+@pytest.mark.parametrize(
+    ("normals", "error", "match"),
+    [
+        (np.ones((300, 2)), ValueError, "shape"),
+        (np.ones((299, 3)), ValueError, "shape"),
+        (np.zeros((300, 3)), ValueError, "zero, NaN or infinite"),
+        (np.full((300, 3), np.nan), ValueError, "zero, NaN or infinite"),
+        (np.ones((300, 3), complex), TypeError, "real"),
+    ],
+)
+def test_bad_normals(cloud, normals, error, match):
+    with pytest.raises(error, match=match):
+        lmm.build_rings(cloud, normals=normals)
+
+
+def test_normals_only_in_r3():
+    points = lmm.embed(lmm.random_sphere(200, seed=1), 4)
+    with pytest.raises(ValueError, match="only in R\\^3"):
+        lmm.build_rings(points, normals=points)
+
+
 def test_rings_used_with_a_different_cloud(cloud):
     rings = lmm.build_rings(cloud)
     other = lmm.random_sphere(301, seed=9)

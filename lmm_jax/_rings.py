@@ -36,7 +36,9 @@ yet certain are redone with twice as many, up to ``k_max``. Points that stay ope
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
+from concurrent.futures import ThreadPoolExecutor
 
 import jax
 import numpy as np
@@ -75,6 +77,10 @@ _RAY_TOL = 1e-2
 # plane of a boundary point tilts towards the interior, which turns the straight angle between
 # its two boundary neighbours into a sliver of nearly pi (a cylinder grid gained 7% area).
 _GAP_TOL = 1e-2
+# The host step works on blocks of rows: a block's temporaries stay in cache (30% faster on one
+# core than whole arrays at 100k points) and NumPy releases the GIL in its loops, so blocks run
+# in parallel threads.
+_BLOCK = 8192
 
 
 @dataclasses.dataclass(frozen=True)
@@ -196,6 +202,23 @@ jax.tree_util.register_dataclass(Rings)
 
 
 # --------------------------------------------------------------------------------------------
+# Blocks
+
+
+def _in_blocks(fn, n_rows: int, *arrays) -> list:
+    """``fn`` on consecutive row blocks of ``arrays``, in threads; the list of its results."""
+    blocks = [slice(s, s + _BLOCK) for s in range(0, n_rows, _BLOCK)]
+    if len(blocks) == 1:
+        return [fn(*arrays)]
+    workers = min(
+        len(blocks),
+        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1,
+    )
+    with ThreadPoolExecutor(workers) as pool:
+        return list(pool.map(lambda b: fn(*(a[b] for a in arrays)), blocks))
+
+
+# --------------------------------------------------------------------------------------------
 # Frames
 
 
@@ -204,10 +227,15 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     n_pts, dim = points.shape
     if dim == 2:  # a planar domain: its own tangent plane
         return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy()
-    nb = points[knn]  # (N, kp+1, n), the point itself included
-    centred = nb - nb.mean(axis=1, keepdims=True)
-    cov = np.einsum("nki,nkj->nij", centred, centred)
-    evals, evecs = np.linalg.eigh(cov)  # ascending
+
+    def eigh(rows):
+        nb = points[rows]  # (M, kp+1, n), the point itself included
+        centred = nb - nb.mean(axis=1, keepdims=True)
+        return np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))  # ascending
+
+    parts = _in_blocks(eigh, n_pts, knn)
+    evals = np.concatenate([p[0] for p in parts])
+    evecs = np.concatenate([p[1] for p in parts])
     ratio = evals[:, -2] / np.maximum(evals[:, -1], np.finfo(float).tiny)
     flat = ratio < 1e-10
     if flat.any():
@@ -252,7 +280,7 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
     return np.linalg.norm(total, axis=(1, 2)) / np.maximum(each, 1e-300)
 
 
-def _orient_rings(tris, mask, n_pts: int, flatness, frames_oriented: bool = False):
+def _orient_rings(points, tris, mask, frames_oriented: bool = False):
     """Choose each ring's orientation so that rings sharing a triangle traverse it alike.
 
     Rings come out counter-clockwise in their own PCA frame, whose sign is arbitrary. Two rings
@@ -266,6 +294,7 @@ def _orient_rings(tris, mask, n_pts: int, flatness, frames_oriented: bool = Fals
     rings to reverse, rings that still disagree with a neighbour (non-orientable surface or
     inconsistent rings), and the connected component of each point.
     """
+    n_pts = points.shape[0]
     t = tris[mask].astype(np.int64)  # (E, 3) with the owner first
     owner = t[:, 0]
     s = np.sort(t, axis=1)
@@ -279,39 +308,48 @@ def _orient_rings(tris, mask, n_pts: int, flatness, frames_oriented: bool = Fals
     pair = ~first
     a, b = owner[head[pair]], owner[pair]
     rel = parity[head[pair]] * parity[pair]
-    # Trust a pair of rings by how well they agree: the spanning tree prefers pairs sharing
-    # two triangles listed alike over pairs sharing one, and those over pairs that disagree.
     lo, hi = np.minimum(a, b), np.maximum(a, b)
     pair_key, inverse = np.unique(lo * n_pts + hi, return_inverse=True)
     agree = np.bincount(inverse, weights=rel)
     shared = np.bincount(inverse)
     pa, pb = np.divmod(pair_key, n_pts)
-    weight = np.where(np.abs(agree) < shared, 3.0, np.where(shared >= 2, 1.0, 2.0))
-    weight = weight + 4.0 * (2.0 - flatness[pa] - flatness[pb])
-    graph = sp.coo_matrix((weight, (pa, pb)), shape=(n_pts, n_pts)).tocsr()
-    tree = csgraph.minimum_spanning_tree(graph).tocoo()
-    n_comp, labels = csgraph.connected_components(graph, directed=False)
+    n_comp, labels = csgraph.connected_components(
+        sp.coo_matrix((shared, (pa, pb)), shape=(n_pts, n_pts)), directed=False
+    )
     _, roots = np.unique(labels, return_index=True)
-    # A super-root joined to one point per component makes the forest a single tree.
-    r = np.concatenate([tree.row, np.full(n_comp, n_pts)])
-    c = np.concatenate([tree.col, roots])
-    full = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(n_pts + 1, n_pts + 1)).tocsr()
-    _, pred = csgraph.breadth_first_order(full, n_pts, directed=False, return_predecessors=True)
-    pred[n_pts] = n_pts
-    # Relative sign of each tree edge (node, pred): look it up among the shared triangles.
-    pair_rel = np.where(agree < 0, -1.0, 1.0)
+    # Relative sign of each pair, looked up by (node, predecessor) in either order.
     edge_key = np.concatenate([pair_key, pb * n_pts + pa])
-    edge_rel = np.concatenate([pair_rel, pair_rel])
+    edge_rel = np.tile(np.where(agree < 0, -1.0, 1.0), 2)
     srt = np.argsort(edge_key)
     edge_key, edge_rel = edge_key[srt], edge_rel[srt]
-    sign = np.ones(n_pts + 1)
-    inner = np.flatnonzero(pred[:n_pts] != n_pts)
-    sign[inner] = edge_rel[np.searchsorted(edge_key, inner * n_pts + pred[inner])]
-    while (pred != n_pts).any():  # pointer jumping: sign becomes the product up to the root
-        sign = sign * sign[pred]
-        pred = pred[pred]
-    sign = sign[:n_pts]
-    bad = sign[a] * sign[b] * rel < 0
+
+    def signs(tree_rows, tree_cols):
+        # A super-root joined to one point per component makes the forest a single tree.
+        r = np.concatenate([tree_rows, np.full(n_comp, n_pts)])
+        c = np.concatenate([tree_cols, roots])
+        full = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(n_pts + 1, n_pts + 1)).tocsr()
+        _, pred = csgraph.breadth_first_order(full, n_pts, directed=False, return_predecessors=True)
+        pred[n_pts] = n_pts
+        sign = np.ones(n_pts + 1)
+        inner = np.flatnonzero(pred[:n_pts] != n_pts)
+        sign[inner] = edge_rel[np.searchsorted(edge_key, inner * n_pts + pred[inner])]
+        while (pred != n_pts).any():  # pointer jumping: sign becomes the product up to the root
+            sign = sign * sign[pred]
+            pred = pred[pred]
+        return sign[:n_pts], sign[a] * sign[b] * rel < 0
+
+    # Where all rings agree, every spanning tree gives the same signs: try the breadth-first
+    # tree of the whole graph first. Otherwise trust pairs by how well they agree: the minimum
+    # spanning tree prefers pairs sharing two triangles listed alike over pairs sharing one,
+    # those over pairs that disagree, and flat rings over folded ones.
+    sign, bad = signs(pa, pb)
+    if bad.any():
+        flatness = _ring_flatness(points, tris, mask)
+        weight = np.where(np.abs(agree) < shared, 3.0, np.where(shared >= 2, 1.0, 2.0))
+        weight = weight + 4.0 * (2.0 - flatness[pa] - flatness[pb])
+        graph = sp.coo_matrix((weight, (pa, pb)), shape=(n_pts, n_pts)).tocsr()
+        tree = csgraph.minimum_spanning_tree(graph).tocoo()
+        sign, bad = signs(tree.row, tree.col)
     if frames_oriented and np.count_nonzero(rel < 0) <= np.count_nonzero(bad):
         sign, bad = np.ones(n_pts), rel < 0
     conflict = np.zeros(n_pts, bool)
@@ -467,7 +505,23 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
     nb = idx[todo, 1 : k0 + 1]
     r_out = dist[todo, k0 + 1] if k0 + 1 < dist.shape[1] else np.full(m_rows, np.inf)
     while True:
-        out = _local_rings(pts, frames, todo[rows], nb, r_out, priority)
+        parts = _in_blocks(
+            lambda c, b, r: _local_rings(pts, frames, c, b, r, priority),
+            rows.size,
+            todo[rows],
+            nb,
+            r_out,
+        )
+        width = max(p[0].shape[1] for p in parts)
+        out = [
+            np.concatenate(
+                [
+                    np.pad(p[0], ((0, 0), (0, width - p[0].shape[1])), constant_values=-1)
+                    for p in parts
+                ]
+            )
+        ]
+        out += [np.concatenate([p[i] for p in parts]) for i in range(1, 7)]
         width = out[0].shape[1]
         if width > verts.shape[1]:
             verts = np.pad(verts, ((0, 0), (0, width - verts.shape[1])), constant_values=-1)
@@ -503,50 +557,50 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
 
 
 def _triangles_from_rings(verts, count, is_open):
-    """Ring vertex lists ``(N, R)`` to triangles ``(N, T, 3)`` and their mask."""
+    """Ring vertex lists ``(N, R)`` to triangles ``(N, T, 3)``, their mask and, for each
+    triangle, the positions of its ``j`` and ``k`` in the vertex list ``(N, T, 2)``."""
     n_pts, width = verts.shape
     ar = np.arange(width)
     n_tri = np.where(is_open, np.maximum(count - 1, 0), count)
-    mask = ar[None, :] < n_tri[:, None]
-    nxt = np.where(ar + 1 < count[:, None], ar + 1, 0)
-    centre = np.arange(n_pts)[:, None]
-    j = np.where(mask, verts, centre)
-    k = np.where(mask, verts[np.arange(n_pts)[:, None], nxt], centre)
     t = max(int(n_tri.max()), 1)
-    tris = np.stack([np.broadcast_to(centre, j.shape), j, k], axis=-1)[:, :t]
-    return tris, mask[:, :t]
+    mask = ar[None, :t] < n_tri[:, None]
+    nxt = np.where(ar[:t] + 1 < count[:, None], ar[:t] + 1, 0)
+    centre = np.arange(n_pts)[:, None]
+    j = np.where(mask, verts[:, :t], centre)
+    k = np.where(mask, np.take_along_axis(verts, nxt, axis=1), centre)
+    tris = np.stack([np.broadcast_to(centre, j.shape), j, k], axis=-1)
+    return tris, mask, np.stack([np.broadcast_to(ar[:t], nxt.shape), nxt], axis=-1)
 
 
-def _reverse(tris, mask, flip):
-    """Reverse the rings where ``flip``: the triangle order and each triangle's orientation."""
-    count = mask.sum(axis=1, keepdims=True)
-    ar = np.arange(mask.shape[1])
-    order = np.where(flip[:, None] & mask, count - 1 - ar, ar)
-    out = np.take_along_axis(tris, order[:, :, None], axis=1)
-    out[flip] = out[flip][:, :, [0, 2, 1]]
-    return out
+def _reverse(verts, count, flip):
+    """Reverse the ring vertex lists where ``flip`` (which reverses their triangles)."""
+    ar = np.arange(verts.shape[1])
+    order = np.where(flip[:, None] & (ar < count[:, None]), count[:, None] - 1 - ar, ar)
+    return np.take_along_axis(verts, order, axis=1)
 
 
-def _outward(points, tris, mask, labels):
-    """Flip the components in R^3 whose ring triangles enclose negative volume.
+def _outward(points, tris, mask, flip, labels):
+    """Which components in R^3 enclose negative volume once the rings ``flip`` are reversed.
 
-    For a closed component this is the outward orientation. A component with a boundary
-    encloses nothing, but the same rule (positive signed volume about its centroid) still
-    fixes its orientation deterministically, e.g. for a closed surface with a few open rings.
+    Reversing those gives the outward orientation of a closed component. A component with a
+    boundary encloses nothing, but the same rule (positive signed volume about its centroid)
+    still fixes its orientation deterministically, e.g. for a closed surface with a few open
+    rings.
     """
+    n_comp = labels.max() + 1
     if points.shape[1] != 3:
-        return tris
+        return np.zeros(n_comp, bool)
     centre = np.stack([np.bincount(labels, weights=points[:, d]) for d in range(3)], 1)
     centre /= np.bincount(labels)[:, None]
-    owner = labels[tris[:, :, 0][mask]]
-    a, b, c = (points[tris[:, :, s][mask]] - centre[owner] for s in range(3))
+    owner = tris[:, :, 0][mask]
+    a, b, c = (points[tris[:, :, s][mask]] - centre[labels[owner]] for s in range(3))
     det = (
         a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
         + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
         + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
     )
-    vol = np.bincount(owner, weights=det, minlength=centre.shape[0])
-    return _reverse(tris, mask, (vol < 0)[labels])
+    vol = np.bincount(labels[owner], weights=np.where(flip[owner], -det, det), minlength=n_comp)
+    return vol < 0
 
 
 def _sorted_unique(keys: np.ndarray) -> np.ndarray:
@@ -554,12 +608,19 @@ def _sorted_unique(keys: np.ndarray) -> np.ndarray:
     return keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
 
 
-def _pattern(tris, mask, n_pts):
-    """The union neighbour pattern, twins, ring membership and triangle slots."""
-    i = tris[:, :, 0][mask].astype(np.int64)
-    j = tris[:, :, 1][mask].astype(np.int64)
-    k = tris[:, :, 2][mask].astype(np.int64)
-    ring_keys = _sorted_unique(np.concatenate([i * n_pts + j, i * n_pts + k]))
+def _pattern(verts, in_tri, positions, mask):
+    """The union neighbour pattern, twins, ring membership and triangle slots.
+
+    ``verts`` ``(N, R)`` are the ring vertex lists and ``in_tri`` marks the entries that are in
+    a ring triangle; ``positions`` ``(N, T, 2)`` are the list places of each triangle's ``j``
+    and ``k``, so the slots of the ring vertices, found once, give the triangle slots.
+    """
+    n_pts = verts.shape[0]
+    rows = np.arange(n_pts, dtype=np.int64)[:, None]
+    # Each ring lists distinct vertices, so sorting within rows sorts the keys.
+    ring_keys = (rows * n_pts + np.sort(np.where(in_tri, verts, n_pts), axis=1))[
+        np.sort(~in_tri, axis=1) == 0
+    ]
     ri, rj = np.divmod(ring_keys, n_pts)
     keys = _sorted_unique(np.concatenate([ring_keys, rj * n_pts + ri]))
     row, col = np.divmod(keys, n_pts)
@@ -567,24 +628,19 @@ def _pattern(tris, mask, n_pts):
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
     slot = np.arange(keys.size) - starts[row]
     width = max(int(counts.max()), 1)
-    neighbors = np.tile(np.arange(n_pts)[:, None], (1, width))
+    neighbors = np.tile(rows, (1, width))
     neighbors[row, slot] = col
     nmask = np.zeros((n_pts, width), bool)
     nmask[row, slot] = True
     twin = np.arange(n_pts * width).reshape(n_pts, width)
-    t = np.searchsorted(keys, col * n_pts + row)
-    twin[row, slot] = col * width + slot[t]
+    twin[row, slot] = col * width + slot[np.searchsorted(keys, col * n_pts + row)]
     in_ring = np.zeros((n_pts, width), bool)
     r = np.searchsorted(keys, ring_keys)
     in_ring[row[r], slot[r]] = True
-
-    def slot_of(a, b):
-        return slot[np.searchsorted(keys, a.astype(np.int64) * n_pts + b)]
-
-    slots = np.zeros(tris.shape[:2] + (2,), np.int64)
-    slots[mask, 0] = slot_of(i, j)
-    slots[mask, 1] = slot_of(i, k)
-    return neighbors, nmask, twin, in_ring, slots
+    vert_slot = np.zeros(verts.shape, np.int64)
+    vert_slot[in_tri] = slot[np.searchsorted(keys, (rows * n_pts + verts)[in_tri])]
+    slots = np.take_along_axis(vert_slot, positions.reshape(n_pts, -1), axis=1)
+    return neighbors, nmask, twin, in_ring, slots.reshape(positions.shape) * mask[..., None]
 
 
 def build_rings(
@@ -694,14 +750,13 @@ def build_rings(
             full[redo] = part[keep]
         pca_frame[redo] = True
 
-    width = max(int(count.max()), 1)
-    tris, mask = _triangles_from_rings(verts[:, :width], count, is_open)
-    flip, conflict, labels = _orient_rings(
-        tris, mask, n_pts, _ring_flatness(pts, tris, mask), frames_oriented=normals is not None
-    )
-    tris = _reverse(tris, mask, flip)
-    tris = _outward(pts, tris, mask, labels)
-    neighbors, nmask, twin, in_ring, slots = _pattern(tris, mask, n_pts)
+    verts = verts[:, : max(int(count.max()), 1)]
+    tris, mask, _ = _triangles_from_rings(verts, count, is_open)
+    flip, conflict, labels = _orient_rings(pts, tris, mask, frames_oriented=normals is not None)
+    verts = _reverse(verts, count, flip ^ _outward(pts, tris, mask, flip, labels)[labels])
+    tris, mask, positions = _triangles_from_rings(verts, count, is_open)
+    in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
+    neighbors, nmask, twin, in_ring, slots = _pattern(verts, in_tri, positions, mask)
     rows = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
     ring_graph = sp.coo_matrix((np.ones(rows.size), (rows, neighbors[nmask])), (n_pts, n_pts))
     n_components = csgraph.connected_components(ring_graph, directed=False)[0]

@@ -231,7 +231,8 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     def eigh(rows):
         nb = points[rows]  # (M, kp+1, n), the point itself included
         centred = nb - nb.mean(axis=1, keepdims=True)
-        return np.linalg.eigh(np.einsum("nki,nkj->nij", centred, centred))  # ascending
+        cov = np.matmul(np.swapaxes(centred, 1, 2), centred)
+        return np.linalg.eigh(cov)  # ascending
 
     parts = _in_blocks(eigh, n_pts, knn)
     evals = np.concatenate([p[0] for p in parts])

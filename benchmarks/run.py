@@ -178,13 +178,23 @@ def rl_area(points: np.ndarray):
     return float(mass.sum()), {"nnz": int(mass.nnz), "diagonal": bool(mass.nnz == mass.shape[0])}
 
 
-def ours(points: np.ndarray, *, volume: bool):
+def vertex_normals(points: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Area-weighted vertex normals of a triangle mesh (what a scanner or mesher provides)."""
+    p = points[faces]
+    face_normals = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+    normals = np.zeros_like(points)
+    for s in range(3):
+        np.add.at(normals, faces[:, s], face_normals)
+    return normals
+
+
+def ours(points: np.ndarray, *, volume: bool, normals=None):
     """Our area and (optionally) both volumes; each value is a float or an error string."""
     import lmm_jax as lmm
 
     out: dict = {}
     t0 = time.perf_counter()
-    rings = lmm.build_rings(points)
+    rings = lmm.build_rings(points, normals=normals)
     out["build_s"] = time.perf_counter() - t0
     out["rings"] = rings.stats()
     out["area"] = float(lmm.area(points, rings))
@@ -510,60 +520,58 @@ def section_shapes(data_dir: Path) -> dict:
         d = np.load(path)
         p = np.asarray(d["points"], dtype=np.float64)
         ref_a, ref_v = float(d["mesh_area"]), float(d["mesh_volume"])
-        try:
-            o = ours(p, volume=True)
-        except Exception as exc:  # noqa: BLE001 - recorded in the table
-            msg = short_error(exc)
-            o = {"area": msg, "volume_tetra": msg, "volume_pca": msg, "rings": {}}
         ra, _ = rl_area(p)
-        st = o["rings"]
-        raw.append(
-            dict(name=name, n=len(p), mesh_area=ref_a, mesh_volume=ref_v, ours=o, rl_area=ra)
-        )
-        area_rows.append(
-            [
-                name,
-                len(p),
-                f"{ref_a:.4f}",
-                notes.cell(o["area"], num),
-                notes.cell(o["area"], lambda x, r=ref_a: pct(rel(x, r))),
-                notes.cell(ra, num),
-                notes.cell(ra, lambda x, r=ref_a: pct(rel(x, r))),
-                ", ".join(
-                    f"{st.get(k, '?')} {k.replace('_', ' ')}"
-                    for k in ("boundary", "uncertified", "orientation_conflicts")
-                ),
-            ]
-        )
-        vt, vp = o["volume_tetra"], o["volume_pca"]
-        vol_rows.append(
-            [
-                name,
-                f"{ref_v:.5f}",
-                notes.cell(vt, lambda x: num(x, 5)),
-                notes.cell(vt, lambda x, r=ref_v: pct(rel(x, r))),
-                notes.cell(vp, lambda x: num(x, 5)),
-                notes.cell(vp, lambda x, r=ref_v: pct(rel(x, r))),
-            ]
-        )
-        if "volume_tetra_allow_open" in o or "volume_pca_allow_open" in o:
-            vt = o.get("volume_tetra_allow_open", "-")
-            vp = o.get("volume_pca_allow_open", "-")
-            vol_rows.append(
+        for label, normals in ((name, None), (f"{name}, mesh normals", "mesh")):
+            if normals == "mesh":
+                normals = vertex_normals(p, d["faces"])
+            try:
+                o = ours(p, volume=True, normals=normals)
+            except Exception as exc:  # noqa: BLE001 - recorded in the table
+                msg = short_error(exc)
+                o = {"area": msg, "volume_tetra": msg, "volume_pca": msg, "rings": {}}
+            st = o["rings"]
+            raw.append(
+                dict(name=label, n=len(p), mesh_area=ref_a, mesh_volume=ref_v, ours=o, rl_area=ra)
+            )
+            rl = normals is None  # robust_laplacian takes no normals: one row per shape
+            area_rows.append(
                 [
-                    f"{name}, `allow_open=True` ({st.get('boundary', '?')} open rings)",
-                    f"{ref_v:.5f}",
-                    notes.cell(vt, lambda x: num(x, 5)),
-                    notes.cell(vt, lambda x, r=ref_v: pct(rel(x, r))),
-                    notes.cell(vp, lambda x: num(x, 5)),
-                    notes.cell(vp, lambda x, r=ref_v: pct(rel(x, r))),
+                    label,
+                    len(p),
+                    f"{ref_a:.4f}",
+                    notes.cell(o["area"], num),
+                    notes.cell(o["area"], lambda x, r=ref_a: pct(rel(x, r))),
+                    notes.cell(ra, num) if rl else "-",
+                    notes.cell(ra, lambda x, r=ref_a: pct(rel(x, r))) if rl else "-",
+                    ", ".join(
+                        f"{st.get(k, '?')} {k.replace('_', ' ')}"
+                        for k in ("boundary", "uncertified", "orientation_conflicts")
+                    ),
                 ]
             )
+            variants = [(label, "")]
+            if "volume_tetra_allow_open" in o or "volume_pca_allow_open" in o:
+                open_label = f"{label}, `allow_open=True` ({st.get('boundary', '?')} open rings)"
+                variants.append((open_label, "_allow_open"))
+            for row_label, suffix in variants:
+                vt, vp = o.get(f"volume_tetra{suffix}", "-"), o.get(f"volume_pca{suffix}", "-")
+                vol_rows.append(
+                    [
+                        row_label,
+                        f"{ref_v:.5f}",
+                        notes.cell(vt, lambda x: num(x, 5)),
+                        notes.cell(vt, lambda x, r=ref_v: pct(rel(x, r))),
+                        notes.cell(vp, lambda x: num(x, 5)),
+                        notes.cell(vp, lambda x, r=ref_v: pct(rel(x, r))),
+                    ]
+                )
     text = [
         head,
         "",
         f"`{data_dir}/{{spot,cheburashka}}.npz`: only `points` are used; `mesh_area` and "
-        "`mesh_volume` (computed from the mesh's faces) are the reference.",
+        "`mesh_volume` (computed from the mesh's faces) are the reference. The rows "
+        "'mesh normals' also pass `build_rings(points, normals=...)` the mesh's area-weighted "
+        "vertex normals, as a scanner would supply them (the faces are not used otherwise).",
         "",
         "Area:",
         "",

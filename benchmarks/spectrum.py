@@ -597,7 +597,10 @@ def section_shapes(data_dir: Path) -> dict:
         return base.missing_data("real_shapes", head, data_dir)
     raw, rows, ref_rows, first_rows = [], [], [], []
     notes = Footnotes()
-    tested = tuple(OURS_LABELS.items()) + (("rl", "robust_laplacian (points only)"),)
+    tested = tuple(OURS_LABELS.items()) + (
+        ("ours_normals", "ours, defaults, mesh normals given (`build_rings(points, normals=...)`)"),
+        ("rl", "robust_laplacian (points only)"),
+    )
     for name in SHAPES:
         path = data_dir / f"{name}.npz"
         if not path.exists():
@@ -617,6 +620,13 @@ def section_shapes(data_dir: Path) -> dict:
                 r["vals"][key] = r["rings"]
                 continue
             r["vals"][key], r["seconds"][key] = timed(ours_vals, p, rings, SHAPE_K, **kw)
+        try:
+            rings_n = lmm.build_rings(p, normals=base.vertex_normals(p, faces))
+            r["rings_normals"] = rings_n.stats()
+            got = timed(ours_vals, p, rings_n, SHAPE_K)
+            r["vals"]["ours_normals"], r["seconds"]["ours_normals"] = got
+        except Exception as exc:  # noqa: BLE001
+            r["vals"]["ours_normals"] = r["rings_normals"] = short_error(exc)
         r["vals"]["rl"], r["seconds"]["rl"] = timed(rl_vals, p, SHAPE_K)
         fem = igl_vals(p, faces, SHAPE_K)
         for m in IGL_MASS:
@@ -633,13 +643,20 @@ def section_shapes(data_dir: Path) -> dict:
                     "max": float(err.max()),
                     "argmax": int(err.argmax()) + 1,
                 }
-        st = r["rings"] if isinstance(r["rings"], dict) else {}
-        ring_txt = ", ".join(
-            f"{st.get(k, '?')} {k.replace('_', ' ')}"
-            for k in ("boundary", "uncertified", "orientation_conflicts")
-        )
-        if "one_sided_edges" in st:
-            ring_txt += f", {st['one_sided_edges'] * 100:.1f}% one-sided edges"
+
+        def ring_text(st):
+            if not isinstance(st, dict):
+                return ""
+            txt = ", ".join(
+                f"{st.get(k, '?')} {k.replace('_', ' ')}"
+                for k in ("boundary", "uncertified", "orientation_conflicts")
+            )
+            return txt + f", {st['one_sided_edges'] * 100:.1f}% one-sided edges"
+
+        ring_txt = {
+            "ours_lumped": ring_text(r["rings"]),
+            "ours_normals": ring_text(r.get("rings_normals")),
+        }
         for key, label in tested:
             cells = []
             for m in IGL_MASS:
@@ -649,7 +666,7 @@ def section_shapes(data_dir: Path) -> dict:
                     cells += [notes.cell(v, str), "-"]
                 else:
                     cells += [fmt_pct(ev["mean"]), f"{fmt_pct(ev['max'])} (#{ev['argmax']})"]
-            rows.append([name, label] + cells + [ring_txt if key == "ours_lumped" else ""])
+            rows.append([name, label] + cells + [ring_txt.get(key, "")])
         for a, b in (("barycentric", "full"), ("voronoi", "full"), ("barycentric", "voronoi")):
             ev = r["errors"].get(f"igl_{a} vs igl_{b}")
             if ev:
@@ -682,7 +699,8 @@ def section_shapes(data_dir: Path) -> dict:
     text = [
         head,
         "",
-        f"`{data_dir}/{{spot,cheburashka}}.npz`. Ours and robust_laplacian see only `points`; "
+        f"`{data_dir}/{{spot,cheburashka}}.npz`. Ours and robust_laplacian see only `points` "
+        "(the 'mesh normals' row also gets the mesh's area-weighted vertex normals); "
         "the reference is linear FEM on the shape's own `faces`: `-igl.cotmatrix(V, F)` against "
         "`igl.massmatrix(V, F, type)` for the barycentric (lumped), voronoi (lumped) and full "
         f"(consistent) mass matrices, solved by `{EIGSH_CALL}`. Relative error "

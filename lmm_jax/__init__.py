@@ -22,6 +22,7 @@ from ._matrices import RingMatrix, mass_matrix, stiffness_matrix
 from ._operators import divergence, gradient, laplacian
 from ._pde import heat, poisson
 from ._rings import (
+    REPAIR_FACING,
     REPAIR_ON_NORMAL,
     REPAIR_ORIENTATION,
     REPAIR_PCA_FRAME,
@@ -42,6 +43,7 @@ __all__ = [
     "REPAIR_ORIENTATION",
     "REPAIR_ON_NORMAL",
     "REPAIR_PCA_FRAME",
+    "REPAIR_FACING",
     "TriangleGeometry",
     "triangle_geometry",
     "gradient",

@@ -56,6 +56,7 @@ __all__ = [
     "REPAIR_ORIENTATION",
     "REPAIR_ON_NORMAL",
     "REPAIR_PCA_FRAME",
+    "REPAIR_FACING",
 ]
 
 # Bits of ``Rings.repairs``.
@@ -64,6 +65,7 @@ REPAIR_UNCERTIFIED = 2  # not certified at the largest K: a farther point could 
 REPAIR_ORIENTATION = 4  # lists a shared triangle against a neighbour (non-orientable or folded)
 REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out of the ring
 REPAIR_PCA_FRAME = 16  # open in the plane of the given normal, closed in the PCA plane
+REPAIR_FACING = 32  # neighbours whose given normals face the other way were left out
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
@@ -81,6 +83,12 @@ _GAP_TOL = 1e-2
 # core than whole arrays at 100k points) and NumPy releases the GIL in its loops, so blocks run
 # in parallel threads.
 _BLOCK = 8192
+# With oriented normals given, a neighbour whose normal makes more than this cosine's angle
+# (127 degrees) with the centre's lies on the far face of a thin part, not next to it on the
+# surface. Genuine neighbours turn that far only around a rim sampled more coarsely than its
+# radius; the threshold was chosen on cheburashka with its mesh's normals (eigenvalues 1..30
+# against FEM: 2.5% mean at -0.3, 1.7% at -0.6, 2.1% at -0.8; 2.7% with no filter).
+_FACING = -0.6
 
 
 @dataclasses.dataclass(frozen=True)
@@ -108,7 +116,7 @@ class Rings:
         boundary: ``(N,)`` bool, true where the ring is open (a boundary point).
         repairs: ``(N,)`` uint8 bitmask of what construction had to decide or repair:
             ``REPAIR_TIE``, ``REPAIR_UNCERTIFIED``, ``REPAIR_ORIENTATION``, ``REPAIR_ON_NORMAL``,
-            ``REPAIR_PCA_FRAME``.
+            ``REPAIR_PCA_FRAME``, ``REPAIR_FACING``.
         k: ``(N,)`` int32 neighbours used per point.
         knn: ``(N, k_pca)`` the PCA neighbourhood of each point (for PCA normals).
         n_points, dim: the cloud's shape ``(N, n)``; static under ``jit``.
@@ -194,6 +202,7 @@ class Rings:
             "orientation_conflicts": int(np.count_nonzero(repairs & REPAIR_ORIENTATION)),
             "on_normal": int(np.count_nonzero(repairs & REPAIR_ON_NORMAL)),
             "pca_frame": int(np.count_nonzero(repairs & REPAIR_PCA_FRAME)),
+            "facing": int(np.count_nonzero(repairs & REPAIR_FACING)),
             "one_sided_edges": float(one_sided.sum() / max(mask.sum(), 1)),
         }
 
@@ -488,13 +497,21 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
     return verts.T, count, is_open, tie, reach <= r_out, on_normal.any(axis=0), reach
 
 
-def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, verbose):
+def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, verbose, facing=None):
     """Rings of the points ``todo`` with adaptive K (see the module docstring).
 
     Starts from the ``k0`` nearest neighbours in ``idx`` and doubles K where a ring is not
-    certain, up to ``k_max``. Returns per-row arrays for ``todo``: ring vertices (padded with
-    -1), count, open, tie, certified, on-normal and the K used.
+    certain, up to ``k_max``. With unit normals ``facing``, candidates whose normal faces away
+    from the centre's are left out. Returns per-row arrays for ``todo``: ring vertices
+    (padded with -1), count, open, tie, certified, on-normal and the K used.
     """
+
+    def drop_facing(centres, cand):
+        if facing is None:
+            return cand
+        cos = np.einsum("md,mkd->mk", facing[centres], facing[np.maximum(cand, 0)])
+        return np.where(cos < _FACING, -1, cand)
+
     m_rows = todo.size
     verts = np.full((m_rows, k0), -1, np.int64)
     count = np.zeros(m_rows, np.int64)
@@ -503,7 +520,7 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
     reach = np.zeros(m_rows)
     rows = np.arange(m_rows)  # the rows of ``todo`` still being worked on
     kk = k0
-    nb = idx[todo, 1 : k0 + 1]
+    nb = drop_facing(todo, idx[todo, 1 : k0 + 1])
     r_out = dist[todo, k0 + 1] if k0 + 1 < dist.shape[1] else np.full(m_rows, np.inf)
     while True:
         parts = _in_blocks(
@@ -547,10 +564,24 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
         q = min(kk + 2, pts.shape[0])
         d2, i2 = tree.query(pts[todo[rows]], k=q, workers=-1)
         near = d2[:, k_prev + 1 : kk + 1] < reach[rows, None]
-        new = np.where(near, i2[:, k_prev + 1 : kk + 1], -1)
+        new = drop_facing(todo[rows], np.where(near, i2[:, k_prev + 1 : kk + 1], -1))
         nb = np.concatenate([verts[rows, : max(int(count[rows].max()), 1)], new], axis=1)
         nb = nb[:, (nb >= 0).any(axis=0)]
         r_out = d2[:, kk + 1] if kk + 1 < q else np.full(rows.size, np.inf)
+
+
+def _replace_rows(ring: list, rows: np.ndarray, out, keep: np.ndarray) -> np.ndarray:
+    """Put the recomputed rings ``out`` of ``rows`` where ``keep`` into ``ring`` (in place: the
+    list of per-point arrays from :func:`_adaptive_rings`); returns the rows replaced."""
+    rows, part = rows[keep], out[0][keep]
+    if part.shape[1] > ring[0].shape[1]:
+        extra = part.shape[1] - ring[0].shape[1]
+        ring[0] = np.pad(ring[0], ((0, 0), (0, extra)), constant_values=-1)
+    ring[0][rows] = -1
+    ring[0][rows, : part.shape[1]] = part
+    for full, new in zip(ring[1:], out[1:], strict=True):
+        full[rows] = new[keep]
+    return rows
 
 
 # --------------------------------------------------------------------------------------------
@@ -666,8 +697,12 @@ def build_rings(
         k_max: cap of the adaptive K; default ``min(96, N - 1)``.
         normals: optional ``(N, 3)`` normals of a cloud in R^3 (e.g. from a scanner, or a mesh's
             vertex normals), used for the tangent planes instead of the PCA estimate (eq. 1);
-            length and sign are ignored. Where a part of the surface is thinner than the
-            sampling, PCA tilts towards the far side and given normals are more accurate.
+            their length is ignored. Where a part of the surface is thinner than the sampling,
+            PCA tilts towards the far side and given normals are more accurate. When they are
+            consistently oriented (either side), they also keep the far face of a thin part or
+            a narrow gap out of the rings (``REPAIR_FACING``); with arbitrary signs they give
+            the planes only. A ring that stays open in the given plane is retried in the PCA
+            plane (``REPAIR_PCA_FRAME``).
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
@@ -724,33 +759,39 @@ def build_rings(
         frames = _normal_frames(given)
 
     rows = np.arange(n_pts)
-    verts, count, is_open, tie, certified, on_normal, k_used = _adaptive_rings(
-        pts, frames, tree, dist, idx, rows, k0, k_max, order, verbose
-    )
-    pca_frame = np.zeros(n_pts, bool)
-    if normals is not None and is_open.any():
+    ring = list(_adaptive_rings(pts, frames, tree, dist, idx, rows, k0, k_max, order, verbose))
+    retried = np.zeros(n_pts, np.uint8)  # REPAIR_PCA_FRAME and REPAIR_FACING
+    if normals is not None and ring[2].any():
         # A given normal can be a poor projection plane at a sharp tip, where every neighbour
         # lies on one side of it and the projected ring opens; retry those in the PCA frame
         # and keep the rings that close.
-        redo = rows[is_open]
+        redo = rows[ring[2]]
         pca = _pca_frames(pts, idx[redo, : kp + 1])
         # Keep the given normal's side: e1 x e2 of the normal frames is the normal.
         turned = np.einsum("md,md->m", np.cross(pca[:, :, 0], pca[:, :, 1]), given[redo]) < 0
         frames[redo] = np.where(turned[:, None, None], pca[:, :, ::-1], pca)
         out = _adaptive_rings(pts, frames, tree, dist, idx, redo, k0, k_max, order, verbose)
-        keep = ~out[2]
-        redo = redo[keep]
-        width = out[0].shape[1]
-        if width > verts.shape[1]:
-            verts = np.pad(verts, ((0, 0), (0, width - verts.shape[1])), constant_values=-1)
-        verts[redo] = -1
-        verts[redo, :width] = out[0][keep]
-        for full, part in zip(
-            (count, is_open, tie, certified, on_normal, k_used), out[1:], strict=True
-        ):
-            full[redo] = part[keep]
-        pca_frame[redo] = True
-
+        retried[_replace_rows(ring, redo, out, ~out[2])] |= REPAIR_PCA_FRAME
+    if normals is not None:
+        # Oriented normals (orienting the rings flips at most 1% of them against their
+        # normal, in every component) also tell the far face of a thin part: rebuild the
+        # rings that reach a vertex facing away, without such candidates. Other rings cannot
+        # change (dropping points that are not ring vertices keeps the hull), and a ring that
+        # would open keeps its first form.
+        tris, mask, _ = _triangles_from_rings(ring[0], ring[1], ring[2])
+        flip, _, labels = _orient_rings(pts, tris, mask)
+        flipped = np.bincount(labels, weights=flip) / np.bincount(labels)
+        if np.all(np.minimum(flipped, 1 - flipped) <= 0.01):
+            unit = given / np.linalg.norm(given, axis=1, keepdims=True)
+            cos = np.einsum("md,mkd->mk", unit, unit[np.maximum(ring[0], 0)])
+            redo = rows[((cos < _FACING) & (ring[0] >= 0)).any(axis=1)]
+            if redo.size:
+                out = _adaptive_rings(
+                    pts, frames, tree, dist, idx, redo, k0, k_max, order, verbose, unit
+                )
+                keep = ~out[2] | ring[2][redo]
+                retried[_replace_rows(ring, redo, out, keep)] |= REPAIR_FACING
+    verts, count, is_open, tie, certified, on_normal, k_used = ring
     verts = verts[:, : max(int(count.max()), 1)]
     tris, mask, _ = _triangles_from_rings(verts, count, is_open)
     flip, conflict, labels = _orient_rings(pts, tris, mask, frames_oriented=normals is not None)
@@ -767,7 +808,7 @@ def build_rings(
         + (~certified & ~is_open) * REPAIR_UNCERTIFIED
         + conflict * REPAIR_ORIENTATION
         + on_normal * REPAIR_ON_NORMAL
-        + pca_frame * REPAIR_PCA_FRAME
+        + retried
     ).astype(np.uint8)
     # Back from leaf order to the caller's order: rows move, and so do index values.
     inv = np.empty_like(order)

@@ -201,23 +201,31 @@ def _ellipsoid_area(a, b, c):
 
 
 def test_given_normals_resolve_a_thin_shape():
-    # A pancake 0.1 thick sampled at a spacing of about 0.03: near the rim both faces fall in
+    # A pancake 0.1 thick sampled at a spacing of about 0.02: near the rim both faces fall in
     # each neighbourhood, PCA planes tilt and rings open or cross to the far face. The exact
     # normals give closed rings and the known area and volume.
     axes = (1.0, 0.7, 0.05)
-    points = lmm.random_ellipsoid(4000, axes=axes, seed=3)
+    points = lmm.random_ellipsoid(8000, axes=axes, seed=3)
     normals = points / np.square(axes)
     area, volume = _ellipsoid_area(*axes), 4 / 3 * np.pi * np.prod(axes)
     assert lmm.build_rings(points).n_boundary > 50
     rings = lmm.build_rings(points, normals=normals)
     assert rings.closed
     assert abs(float(lmm.area(points, rings)) / area - 1) < 0.01
-    assert abs(float(lmm.volume(points, rings)) / volume - 1) < 0.025
-    # Only the planes come from the normals: their length and sign do not matter.
+    assert abs(float(lmm.volume(points, rings)) / volume - 1) < 0.02
+    # Oriented normals also keep the far face out of the rings that reached it.
+    facing = (np.asarray(rings.repairs) & lmm.REPAIR_FACING) != 0
+    assert facing.sum() > 20
+    unit = normals / np.linalg.norm(normals, axis=1, keepdims=True)
+    tris, mask = np.asarray(rings.triangles), np.asarray(rings.triangle_mask)
+    cos = np.einsum("nd,ntd->nt", unit, unit[tris[:, :, 1]])
+    assert (cos[facing][mask[facing]] >= -0.6).all()
+    # With arbitrary signs the normals give only the planes: no facing test, same area.
     signs = np.where(np.arange(len(points)) % 3, 2.0, -0.5)[:, None]
-    flipped = lmm.build_rings(points, normals=normals * signs)
-    assert abs(float(lmm.area(points, flipped)) - float(lmm.area(points, rings))) < 1e-12
-    assert abs(float(lmm.volume(points, flipped)) / volume - 1) < 0.025
+    planes_only = lmm.build_rings(points, normals=normals * signs)
+    assert planes_only.stats()["facing"] == 0
+    assert abs(float(lmm.area(points, planes_only)) / area - 1) < 0.01
+    assert abs(float(lmm.volume(points, planes_only)) / volume - 1) < 0.02
 
 
 def test_given_exact_normals_match_pca_on_a_sphere():

@@ -814,9 +814,12 @@ def build_rings(
     inv = np.empty_like(order)
     inv[order] = np.arange(n_pts)
     twin_row, twin_slot = np.divmod(twin[inv], twin.shape[1])
+    # Triangles from the (smaller) vertex lists in the caller's order: the same as mapping them.
+    caller_verts = np.where(verts >= 0, order[verts], -1)[inv]
+    tris = _triangles_from_rings(caller_verts, count[inv], is_open[inv])[0]
     as32 = lambda a: jax.numpy.asarray(a, dtype=np.int32)  # noqa: E731
     return Rings(
-        triangles=as32(order[tris[inv]]),
+        triangles=as32(tris),
         triangle_mask=jax.numpy.asarray(mask[inv]),
         triangle_slots=as32(slots[inv]),
         neighbors=as32(order[neighbors[inv]]),

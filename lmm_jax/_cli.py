@@ -183,7 +183,9 @@ def _dtype(args: argparse.Namespace) -> type:
     return np.float64 if args.x64 else np.float32
 
 
-def _build(points: np.ndarray, args: argparse.Namespace, progress: _Progress) -> Rings:
+def _build(
+    points: np.ndarray, args: argparse.Namespace, progress: _Progress, normals=None
+) -> Rings:
     import lmm_jax as lmm
 
     n_pts = points.shape[0]
@@ -195,7 +197,7 @@ def _build(points: np.ndarray, args: argparse.Namespace, progress: _Progress) ->
             f"for this cloud of N = {n_pts} points"
         )
     with progress.step("building rings" + (f" with K = {k}" if k else " (adaptive K)")) as step:
-        rings = lmm.build_rings(points, k)
+        rings = lmm.build_rings(points, k, normals=normals)
         stats = rings.stats()
         step["note"] = f"K {stats['k_min']}..{stats['k_max']}, {stats['boundary']} open"
     return rings
@@ -214,19 +216,24 @@ def _load(
     from ._io import read_points
 
     with progress.step(f"reading {args.file}") as step:
-        points = read_points(args.file)
-        step["note"] = f"{points.shape[0]} points in R^{points.shape[1]}"
-    if args.columns is not None:
-        bad = [c for c in args.columns if not -points.shape[1] <= c < points.shape[1]]
+        table = read_points(args.file)
+        step["note"] = f"{table.shape[0]} points in R^{table.shape[1]}"
+
+    def columns(option: str, chosen: list[int] | None) -> np.ndarray:
+        if chosen is None:
+            return table
+        bad = [c for c in chosen if not -table.shape[1] <= c < table.shape[1]]
         if bad:
             raise ValueError(
-                f"--columns {bad[0]} is out of range: {args.file} has {points.shape[1]} columns"
+                f"{option} {bad[0]} is out of range: {args.file} has {table.shape[1]} columns"
             )
-        points = points[:, args.columns]
-    points = np.ascontiguousarray(points, dtype=_dtype(args))
+        return table[:, chosen]
+
+    points = np.ascontiguousarray(columns("--columns", args.columns), dtype=_dtype(args))
+    normals = None if args.normals is None else columns("--normals", args.normals)
     if check is not None:
         check(points.shape[0])
-    return points, _build(points, args, progress)
+    return points, _build(points, args, progress, normals)
 
 
 def _check_count(count: int, n_pts: int) -> None:
@@ -544,6 +551,15 @@ def _parser() -> argparse.ArgumentParser:
         metavar="I,J,...",
         help="use only these columns of the file as coordinates (0-based), e.g. 0,1,2 for an "
         ".xyz file that also holds normals or colours; default: all columns",
+    )
+    from_file.add_argument(
+        "--normals",
+        type=_columns,
+        default=None,
+        metavar="I,J,K",
+        help="columns of the file that hold normals (e.g. 3,4,5 for x y z nx ny nz), used for "
+        "the tangent planes instead of PCA; oriented normals also keep the far face of thin "
+        "parts out of the rings (R^3 only); default: PCA planes",
     )
 
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -172,6 +172,23 @@ def test_info_fixed_k_float32_and_columns(sphere, tmp_path, capsys):
     assert code == 2 and "--columns 6 is out of range" in err
 
 
+def test_info_with_normals_from_the_file(sphere, tmp_path, capsys):
+    points, _, area, _ = sphere
+    np.savetxt(tmp_path / "oriented.xyz", np.hstack([points, -2.0 * points]))
+    code, out, err = run(
+        capsys, "info", tmp_path / "oriented.xyz", "--columns", "0,1,2", "--normals", "3,4,5"
+    )
+    assert code == 0, err
+    expected = float(lmm.area(points, lmm.build_rings(points, normals=points)))
+    assert value(out, "area") == pytest.approx(expected, rel=1e-9)  # printed to 10 digits
+    assert value(out, "area") == pytest.approx(area, rel=1e-3)
+    for normals, message in (("3,4,9", "--normals 9 is out of range"), ("3,4", "shape")):
+        code, out, err = run(
+            capsys, "info", tmp_path / "oriented.xyz", "--columns", "0,1,2", "--normals", normals
+        )
+        assert code == 2 and message in err, err
+
+
 def test_spectrum_prints_writes_and_plots(npy, sphere, tmp_path, capsys):
     out_npz, out_csv, png = tmp_path / "s.npz", tmp_path / "s.csv", tmp_path / "s.png"
     code, out, err = run(capsys, "spectrum", npy, "-k", 9, "--out", out_npz, "--plot", png)
@@ -302,7 +319,7 @@ def test_help_explains_every_option(capsys):
         assert option in text, option
     assert main(["distance", "--help"]) == 0
     text = capsys.readouterr().out
-    for option in ("--source", "--method", "fmm", "--out", "--plot", "--neighbors", "--columns"):
+    for option in ("--source", "--method", "fmm", "--out", "--plot", "--neighbors", "--normals"):
         assert option in text, option
 
 

@@ -71,6 +71,20 @@ def test_orientation_of_a_flipped_cloud_is_outward(ico10, rng):
     assert rings.closed
 
 
+def test_open_surface_orientation_is_deterministic(rng):
+    # A cap encloses nothing; its rings are oriented to positive signed volume about the
+    # centroid (away from the sphere's centre), whatever the point order or PCA signs.
+    points = lmm.random_hemisphere(2000, seed=4)
+    for perm in (np.arange(len(points)), rng.permutation(len(points))):
+        cloud = points[perm]
+        rings = lmm.build_rings(cloud)
+        assert rings.n_boundary > 0
+        tris, mask = np.asarray(rings.triangles), np.asarray(rings.triangle_mask)
+        p = cloud[tris[mask]]
+        normal = np.cross(p[:, 1] - p[:, 0], p[:, 2] - p[:, 0])
+        assert np.all(np.einsum("ij,ij->i", normal, p.mean(axis=1)) > 0)
+
+
 def test_boundary_flags_on_plane(plane):
     points, rings = plane
     on_edge = (np.isclose(points[:, :2], 0.0) | np.isclose(points[:, :2], 1.0)).any(axis=1)

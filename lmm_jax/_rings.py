@@ -675,6 +675,42 @@ def _pattern(verts, in_tri, positions, mask):
     return neighbors, nmask, twin, in_ring, slots.reshape(positions.shape) * mask[..., None]
 
 
+def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.ndarray:
+    """What given normals allow beyond the planes, in place on ``frames`` and ``ring``.
+
+    ``rebuild(todo, facing=None)`` recomputes the rings of the rows ``todo`` (adaptive K) in
+    the current ``frames``. Returns the ``REPAIR_PCA_FRAME`` / ``REPAIR_FACING`` bits per point.
+    """
+    retried = np.zeros(len(pts), np.uint8)
+    redo = np.flatnonzero(ring[2])
+    if redo.size:
+        # A given normal can be a poor projection plane at a sharp tip, where every neighbour
+        # lies on one side of it and the projected ring opens; retry those in the PCA frame,
+        # on the given normal's side (e1 x e2 of the normal frames is the normal), and keep
+        # the rings that close.
+        pca = _pca_frames(pts, knn[redo])
+        turned = np.einsum("md,md->m", np.cross(pca[:, :, 0], pca[:, :, 1]), given[redo]) < 0
+        frames[redo] = np.where(turned[:, None, None], pca[:, :, ::-1], pca)
+        out = rebuild(redo)
+        retried[_replace_rows(ring, redo, out, ~out[2])] |= REPAIR_PCA_FRAME
+    # Oriented normals (orienting the rings flips at most 1% of them against their normal, in
+    # every component) also tell the far face of a thin part: rebuild the rings that reach a
+    # vertex facing away, without such candidates. Other rings cannot change (dropping points
+    # that are not ring vertices keeps the hull), and a ring that would open keeps its form.
+    tris, mask, _ = _triangles_from_rings(ring[0], ring[1], ring[2])
+    flip, _, labels = _orient_rings(pts, tris, mask)
+    flipped = np.bincount(labels, weights=flip) / np.bincount(labels)
+    if np.any(np.minimum(flipped, 1 - flipped) > 0.01):
+        return retried
+    unit = given / np.linalg.norm(given, axis=1, keepdims=True)
+    cos = np.einsum("md,mkd->mk", unit, unit[np.maximum(ring[0], 0)])
+    redo = np.flatnonzero(((cos < _FACING) & (ring[0] >= 0)).any(axis=1))
+    if redo.size:
+        out = rebuild(redo, unit)
+        retried[_replace_rows(ring, redo, out, ~out[2] | ring[2][redo])] |= REPAIR_FACING
+    return retried
+
+
 def build_rings(
     points,
     k: int | None = None,
@@ -758,39 +794,16 @@ def build_rings(
         given = _validate.host_normals(normals, pts.shape)[order]
         frames = _normal_frames(given)
 
-    rows = np.arange(n_pts)
-    ring = list(_adaptive_rings(pts, frames, tree, dist, idx, rows, k0, k_max, order, verbose))
-    retried = np.zeros(n_pts, np.uint8)  # REPAIR_PCA_FRAME and REPAIR_FACING
-    if normals is not None and ring[2].any():
-        # A given normal can be a poor projection plane at a sharp tip, where every neighbour
-        # lies on one side of it and the projected ring opens; retry those in the PCA frame
-        # and keep the rings that close.
-        redo = rows[ring[2]]
-        pca = _pca_frames(pts, idx[redo, : kp + 1])
-        # Keep the given normal's side: e1 x e2 of the normal frames is the normal.
-        turned = np.einsum("md,md->m", np.cross(pca[:, :, 0], pca[:, :, 1]), given[redo]) < 0
-        frames[redo] = np.where(turned[:, None, None], pca[:, :, ::-1], pca)
-        out = _adaptive_rings(pts, frames, tree, dist, idx, redo, k0, k_max, order, verbose)
-        retried[_replace_rows(ring, redo, out, ~out[2])] |= REPAIR_PCA_FRAME
-    if normals is not None:
-        # Oriented normals (orienting the rings flips at most 1% of them against their
-        # normal, in every component) also tell the far face of a thin part: rebuild the
-        # rings that reach a vertex facing away, without such candidates. Other rings cannot
-        # change (dropping points that are not ring vertices keeps the hull), and a ring that
-        # would open keeps its first form.
-        tris, mask, _ = _triangles_from_rings(ring[0], ring[1], ring[2])
-        flip, _, labels = _orient_rings(pts, tris, mask)
-        flipped = np.bincount(labels, weights=flip) / np.bincount(labels)
-        if np.all(np.minimum(flipped, 1 - flipped) <= 0.01):
-            unit = given / np.linalg.norm(given, axis=1, keepdims=True)
-            cos = np.einsum("md,mkd->mk", unit, unit[np.maximum(ring[0], 0)])
-            redo = rows[((cos < _FACING) & (ring[0] >= 0)).any(axis=1)]
-            if redo.size:
-                out = _adaptive_rings(
-                    pts, frames, tree, dist, idx, redo, k0, k_max, order, verbose, unit
-                )
-                keep = ~out[2] | ring[2][redo]
-                retried[_replace_rows(ring, redo, out, keep)] |= REPAIR_FACING
+    def rebuild(todo, facing=None):
+        return _adaptive_rings(
+            pts, frames, tree, dist, idx, todo, k0, k_max, order, verbose, facing
+        )
+
+    ring = list(rebuild(np.arange(n_pts)))
+    if normals is None:
+        retried = np.zeros(n_pts, np.uint8)
+    else:
+        retried = _repair_with_normals(pts, given, frames, idx[:, : kp + 1], ring, rebuild)
     verts, count, is_open, tie, certified, on_normal, k_used = ring
     verts = verts[:, : max(int(count.max()), 1)]
     tris, mask, _ = _triangles_from_rings(verts, count, is_open)
@@ -799,8 +812,8 @@ def build_rings(
     tris, mask, positions = _triangles_from_rings(verts, count, is_open)
     in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
     neighbors, nmask, twin, in_ring, slots = _pattern(verts, in_tri, positions, mask)
-    rows = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
-    ring_graph = sp.coo_matrix((np.ones(rows.size), (rows, neighbors[nmask])), (n_pts, n_pts))
+    owner = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
+    ring_graph = sp.coo_matrix((np.ones(owner.size), (owner, neighbors[nmask])), (n_pts, n_pts))
     n_components = csgraph.connected_components(ring_graph, directed=False)[0]
 
     repairs = (

@@ -2,8 +2,9 @@
 
 The generalized problem ``S v = lambda M v`` is solved on the host (SciPy: dense ``eigh`` for
 small clouds, ``eigsh`` in shift-invert mode otherwise), through ``jax.pure_callback`` when
-traced so that it composes with ``jax.jit``. Gradients of the eigenvalues come from a custom
-VJP, ``d lambda = v^T (dS - lambda dM) v`` for M-normalised ``v``; the solver is never unrolled.
+traced so that it composes with ``jax.jit``. Gradients come from a custom VJP, never by
+unrolling the solver: ``d lambda = v^T (dS - lambda dM) v`` for M-normalised ``v``, and for
+eigenvectors one bordered sparse solve each (see :func:`eigs`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import scipy.linalg
+import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import _validate
@@ -26,12 +28,18 @@ __all__ = ["eigs"]
 _DENSE_MAX = 500  # "auto" solves clouds up to this size densely (sparse wins above, measured)
 
 
+def _host_matrices(s_diag, s_off, m_diag, m_off, cols):
+    """``S`` and ``M`` as SciPy CSC arrays from their :class:`RingMatrix` parts (``m_off`` is
+    a 0-d placeholder for the lumped mass matrix)."""
+    s = RingMatrix(np.asarray(s_diag), np.asarray(s_off), np.asarray(cols)).to_scipy("csc")
+    m_off = None if m_off is None or np.ndim(m_off) == 0 else np.asarray(m_off)
+    return s, RingMatrix(np.asarray(m_diag), m_off, np.asarray(cols)).to_scipy("csc")
+
+
 def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
     """The k smallest eigenpairs of ``S v = lambda M v`` on the host (NumPy in, NumPy out)."""
     dtype = np.asarray(s_diag).dtype
-    s = RingMatrix(np.asarray(s_diag), np.asarray(s_off), np.asarray(cols)).to_scipy("csc")
-    m_off = None if m_off is None or np.ndim(m_off) == 0 else np.asarray(m_off)
-    m = RingMatrix(np.asarray(m_diag), m_off, np.asarray(cols)).to_scipy("csc")
+    s, m = _host_matrices(s_diag, s_off, m_diag, m_off, cols)
     n = s.shape[0]
     if method == "dense":
         vals, vecs = scipy.linalg.eigh(s.toarray(), m.toarray(), subset_by_index=[0, k - 1])
@@ -87,19 +95,83 @@ def _jax_dense(s: RingMatrix, m: RingMatrix, k: int):
     return vals[:k], vecs * jnp.where(big < 0, -1.0, 1.0)
 
 
+def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs):
+    """The adjoint vectors of the eigenvector VJP on the host; zero where ``g_vecs`` is.
+
+    For M-normalised ``v`` of a simple eigenvalue ``lambda``, ``dv`` is the solution ``x`` of
+    ``[[S - lambda M, M v], [v^T M, 0]] [x; mu] = [-(dS - lambda dM) v; 0]`` plus
+    ``-(v^T dM v) / 2 v``, and the bordered matrix is symmetric, so ``g^T dv`` needs one solve
+    per eigenvector with the right-hand side ``[g; 0]``, whatever ``dS`` and ``dM`` are.
+    """
+    vals, vecs, g_vecs = (np.asarray(a) for a in (vals, vecs, g_vecs))
+    out = np.zeros_like(vecs)
+    wanted = np.flatnonzero(np.any(g_vecs != 0, axis=0))
+    if wanted.size == 0:
+        return out
+    scale = max(float(np.abs(vals).max()), np.finfo(vals.dtype).tiny)
+    for j in wanted:  # a loop over the differentiated eigenvectors, not over points
+        gap = np.abs(np.delete(vals, j) - vals[j]).min(initial=np.inf)
+        if gap <= 1e-10 * scale:
+            raise ValueError(
+                f"eigs: eigenvector {j} belongs to a repeated eigenvalue ({vals[j]:.6g}), where "
+                "a single eigenvector has no derivative; differentiate a function of the whole "
+                "eigenspace instead (e.g. of the eigenvalues)"
+            )
+    s, m = _host_matrices(s_diag, s_off, m_diag, m_off, cols)
+    n = s.shape[0]
+    mv = m @ vecs.astype(np.float64)
+    for j in wanted:
+        border = mv[:, j : j + 1]
+        bordered = sp.bmat([[s - vals[j] * m, border], [border.T, None]], format="csc")
+        rhs = np.append(g_vecs[:, j].astype(np.float64), 0.0)
+        out[:, j] = spla.splu(bordered, permc_spec="MMD_AT_PLUS_A").solve(rhs)[:n]
+    return out
+
+
+def _jax_adjoint(s: RingMatrix, m: RingMatrix, vals, vecs, g_vecs):
+    """:func:`_host_adjoint` by dense solves in JAX (for ``method="jax-dense"``): no host round
+    trip, a loop that skips eigenvectors with a zero cotangent, and NaN for an eigenvector of
+    a numerically repeated eigenvalue (no derivative exists; the host path raises instead)."""
+    a, mass = s.todense(), m.todense()
+    n = a.shape[0]
+    mv = mass @ vecs
+    gaps = jnp.abs(vals[:, None] - vals[None, :]) + jnp.diag(jnp.full(vals.shape, jnp.inf))
+    repeated = gaps.min(axis=1) <= 1e-10 * jnp.max(jnp.abs(vals))
+
+    def one(args):
+        lam, border, g, bad = args
+        top = jnp.concatenate([a - lam * mass, border[:, None]], axis=1)
+        bordered = jnp.concatenate([top, jnp.append(border, 0.0)[None]], axis=0)
+        w = jnp.linalg.solve(bordered, jnp.append(g, 0.0))[:n]
+        return jnp.where(bad, jnp.nan, w)
+
+    def maybe(args):
+        return jax.lax.cond(jnp.any(args[2] != 0), one, lambda _: jnp.zeros(n, vecs.dtype), args)
+
+    return jax.lax.map(maybe, (vals, mv.T, g_vecs.T, repeated)).T
+
+
+def _matrix_parts(s: RingMatrix, m: RingMatrix) -> tuple:
+    """What the host callbacks need of ``S`` and ``M`` (a placeholder for a lumped ``M``)."""
+    m_off = jnp.zeros((), s.diagonal.dtype) if m.offdiag is None else m.offdiag
+    return s.diagonal, s.offdiag, m.diagonal, m_off, s.columns
+
+
+def _on_host(fn, shapes, *args):
+    """``fn`` on the host: called directly on concrete arrays, by ``pure_callback`` if traced."""
+    if not any(isinstance(a, jax.core.Tracer) for a in args):
+        out = fn(*(np.asarray(a) for a in args))
+        return jax.tree_util.tree_map(jnp.asarray, out)
+    return jax.pure_callback(fn, shapes, *args, vmap_method="sequential")
+
+
 def _solve(s: RingMatrix, m: RingMatrix, k: int, method: str):
     if method == "jax-dense":
         return _jax_dense(s, m, k)
-    args = (s.diagonal, s.offdiag, m.diagonal, m.offdiag, s.columns)
-    if m.offdiag is None:
-        args = args[:3] + (jnp.zeros((), s.diagonal.dtype),) + args[4:]
-    host = functools.partial(_host_eigs, k=k, method=method)
-    if not any(isinstance(a, jax.core.Tracer) for a in args):
-        vals, vecs = host(*(np.asarray(a) for a in args))
-        return jnp.asarray(vals), jnp.asarray(vecs)
     n, dtype = s.diagonal.shape[0], s.diagonal.dtype
     shapes = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype))
-    return jax.pure_callback(host, shapes, *args)
+    host = functools.partial(_host_eigs, k=k, method=method)
+    return _on_host(host, shapes, *_matrix_parts(s, m))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
@@ -116,14 +188,26 @@ def _eigs_fwd(k, lumped, symmetrize, method, points, rings):
 
 def _eigs_bwd(k, lumped, symmetrize, method, res, cotangents):
     points, rings, vals, vecs = res
-    g_vals, _ = cotangents  # eigenvectors are treated as constants (documented)
+    g_vals, g_vecs = cotangents
+    s = stiffness_matrix(points, rings, symmetrize)
+    m = mass_matrix(points, rings, lumped=lumped)
+    if method == "jax-dense":
+        w = _jax_adjoint(s, m, vals, vecs, g_vecs)
+    else:
+        shape = jax.ShapeDtypeStruct(vecs.shape, vecs.dtype)
+        w = _on_host(_host_adjoint, shape, *_matrix_parts(s, m), vals, vecs, g_vecs)
+    # g^T dv = -w^T (dS - lambda dM) v - (g^T v) (v^T dM v) / 2, and d lambda =
+    # v^T (dS - lambda dM) v: all bilinear in dS and dM with fixed vectors.
+    a = g_vals * vecs - w
+    c = jnp.sum(g_vecs * vecs, axis=0)
 
-    def rayleigh(p):
+    def bilinear(p):
         s = stiffness_matrix(p, rings, symmetrize)
         m = mass_matrix(p, rings, lumped=lumped)
-        return jnp.sum(g_vals * jnp.sum(vecs * (s @ vecs - vals * (m @ vecs)), axis=0))
+        mv = m @ vecs
+        return jnp.sum(a * (s @ vecs - vals * mv)) - 0.5 * jnp.sum(c * jnp.sum(vecs * mv, axis=0))
 
-    (g_points,) = jax.vjp(rayleigh, points)[1](jnp.ones((), points.dtype))
+    (g_points,) = jax.vjp(bilinear, points)[1](jnp.ones((), points.dtype))
     return g_points, None
 
 
@@ -174,12 +258,20 @@ def eigs(
         largest entry positive.
 
     Differentiation:
-        ``jax.grad`` of any function of the eigenvalues with respect to ``points`` works
-        (``jit`` too), through ``d lambda = v^T (dS - lambda dM) v``. Eigenvectors are treated
-        as constants: their cotangents are ignored. At a repeated eigenvalue only the sum over
-        the whole cluster is differentiable (the formula then gives the trace over the
-        eigenspace, whatever basis the solver returned); the derivative of one member of the
-        cluster is not defined and the value returned for it depends on that basis.
+        ``jax.grad`` (reverse mode, ``jit`` too) of any function of the eigenvalues and
+        eigenvectors with respect to ``points``, through a custom VJP: ``d lambda = v^T (dS -
+        lambda dM) v``, and for each eigenvector with a nonzero cotangent one sparse solve of
+        the bordered system ``[[S - lambda M, M v], [v^T M, 0]]`` on the host (one
+        factorization per differentiated eigenvector: far costlier than the eigenvalues'
+        gradient on large clouds). At a repeated eigenvalue only the sum over the whole
+        cluster is differentiable (for the eigenvalues the formula then gives the trace over
+        the eigenspace, whatever basis the solver returned; the derivative of one member is
+        not defined and the value returned for it depends on that basis). An eigenvector of
+        a numerically repeated eigenvalue (relative gap below 1e-10 to another of the ``k``)
+        raises ``ValueError`` (with ``method="jax-dense"``, which solves densely in JAX, its
+        gradient is NaN instead); ``eigs`` cannot see eigenvalue ``k + 1``, so ask for one
+        more pair than you differentiate. The sign of each eigenvector (largest entry positive)
+        is held fixed, so its derivative is that of a smooth branch.
 
     Raises:
         TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points.

@@ -139,6 +139,37 @@ def test_eigenvalue_gradients(ellipsoid, rng, lumped):
     assert bool(jnp.isfinite(jitted(jnp.asarray(points))).all())
 
 
+@pytest.mark.parametrize(
+    ("method", "lumped"), [("sparse", True), ("dense", False), ("jax-dense", True)]
+)
+def test_eigenvector_gradients(ellipsoid, rng, method, lumped):
+    points, rings = ellipsoid
+    weights = rng.standard_normal((len(points), 8))
+    direction = rng.standard_normal(points.shape)
+    direction /= np.linalg.norm(direction)
+
+    def loss(p):
+        # Eigenvectors 1, 3, 4 (simple eigenvalues: 2.5, 3.8, 7.9), the constant eigenvector 0
+        # and an eigenvalue, so every term of the VJP is exercised.
+        vals, vecs = lmm.eigs(p, rings, 8, lumped=lumped, method=method)
+        used = jnp.array([1.0, 1.0, 0.0, 1.0, 1.0, 0.0, 0.0, 0.0])
+        return jnp.sum(used * jnp.sum(weights * vecs, axis=0) ** 2) + 0.3 * vals[2]
+
+    grad = jax.grad(loss)(jnp.asarray(points))
+    err = abs(float(jnp.sum(grad * direction)) - _fd(lambda p: float(loss(p)), points, direction))
+    assert err <= 1e-5 * float(jnp.linalg.norm(grad))
+    np.testing.assert_allclose(jax.jit(jax.grad(loss))(jnp.asarray(points)), grad, atol=1e-9)
+
+
+def test_eigenvector_of_a_repeated_eigenvalue_has_no_gradient(ico10):
+    points, rings = ico10  # lambda_1 = lambda_2 = lambda_3 on the icosphere, to rounding
+    with pytest.raises(ValueError, match="eigenvector 2 belongs to a repeated eigenvalue"):
+        jax.grad(lambda p: jnp.sum(lmm.eigs(p, rings, 5)[1][:, 2]))(jnp.asarray(points))
+    # The dense JAX path cannot raise under jit: it says so with NaN.
+    grad = jax.grad(lambda p: jnp.sum(lmm.eigs(p, rings, 5, method="jax-dense")[1][:, 2]))
+    assert np.isnan(np.asarray(grad(jnp.asarray(points)))).all()
+
+
 def test_repeated_eigenvalue_cluster_sum_is_differentiable(ico10, rng):
     """On the sphere lambda_1..3 coincide; their sum has a gradient, checked by differences."""
     points, rings = ico10

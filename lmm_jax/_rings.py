@@ -217,7 +217,7 @@ jax.tree_util.register_dataclass(Rings)
 def _in_blocks(fn, n_rows: int, *arrays) -> list:
     """``fn`` on consecutive row blocks of ``arrays``, in threads; the list of its results."""
     blocks = [slice(s, s + _BLOCK) for s in range(0, n_rows, _BLOCK)]
-    if len(blocks) == 1:
+    if len(blocks) <= 1:
         return [fn(*arrays)]
     workers = min(
         len(blocks),

@@ -174,23 +174,24 @@ def _solve(s: RingMatrix, m: RingMatrix, k: int, method: str):
     return _on_host(host, shapes, *_matrix_parts(s, m))
 
 
+def _matrices(points, rings, lumped, symmetrize):
+    return stiffness_matrix(points, rings, symmetrize), mass_matrix(points, rings, lumped=lumped)
+
+
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1, 2, 3))
 def _eigs(k, lumped, symmetrize, method, points, rings):
-    s = stiffness_matrix(points, rings, symmetrize)
-    m = mass_matrix(points, rings, lumped=lumped)
-    return _solve(s, m, k, method)
+    return _solve(*_matrices(points, rings, lumped, symmetrize), k, method)
 
 
 def _eigs_fwd(k, lumped, symmetrize, method, points, rings):
-    vals, vecs = _eigs(k, lumped, symmetrize, method, points, rings)
-    return (vals, vecs), (points, rings, vals, vecs)
+    s, m = _matrices(points, rings, lumped, symmetrize)
+    vals, vecs = _solve(s, m, k, method)
+    return (vals, vecs), (points, rings, vals, vecs, s, m)
 
 
 def _eigs_bwd(k, lumped, symmetrize, method, res, cotangents):
-    points, rings, vals, vecs = res
+    points, rings, vals, vecs, s, m = res
     g_vals, g_vecs = cotangents
-    s = stiffness_matrix(points, rings, symmetrize)
-    m = mass_matrix(points, rings, lumped=lumped)
     if method == "jax-dense":
         w = _jax_adjoint(s, m, vals, vecs, g_vecs)
     else:
@@ -202,8 +203,7 @@ def _eigs_bwd(k, lumped, symmetrize, method, res, cotangents):
     c = jnp.sum(g_vecs * vecs, axis=0)
 
     def bilinear(p):
-        s = stiffness_matrix(p, rings, symmetrize)
-        m = mass_matrix(p, rings, lumped=lumped)
+        s, m = _matrices(p, rings, lumped, symmetrize)
         mv = m @ vecs
         return jnp.sum(a * (s @ vecs - vals * mv)) - 0.5 * jnp.sum(c * jnp.sum(vecs * mv, axis=0))
 

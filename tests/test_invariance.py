@@ -100,3 +100,22 @@ def test_float32(reference):
     np.testing.assert_allclose(np.asarray(values)[1:], base[1:], rtol=1e-4)
     u = lmm.poisson(p32, rings, p32[:, 0])  # float32 default tolerance converges
     assert u.dtype == np.float32 and bool(np.isfinite(np.asarray(u)).all())
+
+
+def test_given_normals_move_with_the_points(reference, rng):
+    # Rotating points and normals together, permuting both, or rescaling the normals changes
+    # nothing. (On the 0.05-thin pancake of test_accuracy, rounding decides a few rim rings
+    # differently after a rotation, with or without normals: 5e-5 of the area.)
+    points = reference[0]
+    normals = points / np.array([1.0, 0.7, 0.5]) ** 2
+    area, volume = _area_volume(points, normals=normals)
+    q = _rotation(rng)
+    perm = rng.permutation(len(points))
+    for moved, turned in (
+        (points @ q.T, normals @ q.T),
+        (points[perm], normals[perm]),
+        (points, normals * rng.uniform(0.1, 10.0, (len(points), 1))),
+    ):
+        a, v = _area_volume(moved, normals=turned)
+        assert a == pytest.approx(area, rel=1e-6)
+        assert v == pytest.approx(volume, rel=1e-6)

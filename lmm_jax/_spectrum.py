@@ -274,7 +274,8 @@ def eigs(
         is held fixed, so its derivative is that of a smooth branch.
 
     Raises:
-        TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points.
+        TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points; in the
+            backward pass, ``ValueError`` for an eigenvector of a repeated eigenvalue.
         RuntimeError: the shift-invert factorization failed or ARPACK did not converge (in
             eager mode; under ``jit`` the same message arrives wrapped by the runtime).
 

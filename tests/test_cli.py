@@ -131,7 +131,7 @@ def test_info_reads_each_format(kind, sphere, tmp_path, capsys):
     assert abs(value(out, "area") / (4 * np.pi) - 1) < 0.009
     assert value(out, "components") == 1
     assert re.search(r"^boundary\s+0 open rings \(closed surface\)", out, re.MULTILINE)
-    assert "repairs         ties=0, uncertified=0, orientation=0, on_normal=0" in out
+    assert "repairs         ties=0, uncertified=0, orientation=0, on_normal=0, pca_frame=0, " in out
     assert "k_min=12" in out and "triangles_max=6" in out
     # Progress goes to stderr, with timings; stdout holds only the report.
     assert "reading" in err and "building rings" in err and re.search(r"\d\.\d\d s", err)
@@ -182,6 +182,7 @@ def test_info_with_normals_from_the_file(sphere, tmp_path, capsys):
     expected = float(lmm.area(points, lmm.build_rings(points, normals=points)))
     assert value(out, "area") == pytest.approx(expected, rel=1e-9)  # printed to 10 digits
     assert value(out, "area") == pytest.approx(area, rel=1e-3)
+    assert "facing=0 (points with each flag)" in out  # a sphere has no far face
     for normals, message in (("3,4,9", "--normals 9 is out of range"), ("3,4", "shape")):
         code, out, err = run(
             capsys, "info", tmp_path / "oriented.xyz", "--columns", "0,1,2", "--normals", normals

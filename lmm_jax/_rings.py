@@ -162,7 +162,7 @@ class Rings:
         def widen(a, width, fill):
             a = np.asarray(a)
             extra = np.broadcast_to(fill, (n, width - a.shape[1]) + a.shape[2:]).astype(a.dtype)
-            return jax.numpy.asarray(np.concatenate([a, extra], axis=1))
+            return jax.device_put(np.concatenate([a, extra], axis=1))
 
         twin = np.asarray(self.twin).astype(np.int64)
         twin = (twin // j_old) * neighbors + twin % j_old
@@ -174,7 +174,7 @@ class Rings:
             triangle_slots=widen(self.triangle_slots, triangles, 0),
             neighbors=widen(self.neighbors, neighbors, rows),
             neighbor_mask=widen(self.neighbor_mask, neighbors, False),
-            twin=jax.numpy.asarray(np.concatenate([twin, own], axis=1).astype(np.int32)),
+            twin=jax.device_put(np.concatenate([twin, own], axis=1).astype(np.int32)),
             in_ring=widen(self.in_ring, neighbors, False),
         )
 
@@ -830,17 +830,18 @@ def build_rings(
     # Triangles from the (smaller) vertex lists in the caller's order: the same as mapping them.
     caller_verts = np.where(verts >= 0, order[verts], -1)[inv]
     tris = _triangles_from_rings(caller_verts, count[inv], is_open[inv])[0]
-    as32 = lambda a: jax.numpy.asarray(a, dtype=np.int32)  # noqa: E731
+    # Cast on the host and device_put: jnp.asarray would compile a conversion kernel per array.
+    as32 = lambda a: jax.device_put(a.astype(np.int32))  # noqa: E731
     return Rings(
         triangles=as32(tris),
-        triangle_mask=jax.numpy.asarray(mask[inv]),
+        triangle_mask=jax.device_put(mask[inv]),
         triangle_slots=as32(slots[inv]),
         neighbors=as32(order[neighbors[inv]]),
-        neighbor_mask=jax.numpy.asarray(nmask[inv]),
+        neighbor_mask=jax.device_put(nmask[inv]),
         twin=as32(order[twin_row] * twin.shape[1] + twin_slot),
-        in_ring=jax.numpy.asarray(in_ring[inv]),
-        boundary=jax.numpy.asarray(is_open[inv]),
-        repairs=jax.numpy.asarray(repairs[inv]),
+        in_ring=jax.device_put(in_ring[inv]),
+        boundary=jax.device_put(is_open[inv]),
+        repairs=jax.device_put(repairs[inv]),
         k=as32(k_used[inv]),
         knn=as32(order[idx[inv, : kp + 1]]),
         n_points=n_pts,

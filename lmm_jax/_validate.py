@@ -114,14 +114,20 @@ def kernel_points(points, rings):
             f"points has shape {tuple(points.shape)} but rings were built for a cloud of shape "
             f"{expected}; rebuild them with lmm_jax.build_rings(points)"
         )
-    points = jnp.asarray(points)
-    if not isinstance(points, jax.core.Tracer) and not bool(jnp.isfinite(points).all()):
+    if isinstance(points, np.ndarray):  # on the host: no device kernel to compile
+        finite = bool(np.isfinite(points).all())
+    elif isinstance(points, jax.core.Tracer):  # cannot be inspected
+        finite = True
+    else:
+        finite = bool(jnp.isfinite(points).all())
+    if not finite:
         bad = ~np.isfinite(np.asarray(points)).all(axis=1)
         raise ValueError(
             f"points contains NaN or infinite coordinates (rows {_first_bad(bad)}); "
             "the operators need finite coordinates"
         )
-    return points
+    # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
+    return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)
 
 
 def point_field(name: str, values, n_points: int, dtype):

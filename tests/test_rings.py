@@ -167,3 +167,16 @@ def test_padded_rings_give_the_same_results_and_compile_once(ellipsoid):
     assert len(traces) == 1
     with pytest.raises(ValueError, match="triangles"):
         rings.pad(1, widths[1])
+
+
+def test_blocks_and_threads_do_not_change_the_rings(monkeypatch):
+    # The host step works on row blocks in threads; tiny blocks (many threads, ragged ring
+    # widths to merge) must give the very same rings as one block.
+    from lmm_jax import _rings
+
+    points = lmm.random_sphere(3000, seed=6)
+    whole = lmm.build_rings(points)
+    monkeypatch.setattr(_rings, "_BLOCK", 97)
+    blocks = lmm.build_rings(points)
+    for name in ("triangles", "triangle_slots", "neighbors", "twin", "repairs", "k", "knn"):
+        np.testing.assert_array_equal(getattr(blocks, name), getattr(whole, name), err_msg=name)

@@ -234,3 +234,24 @@ def test_given_exact_normals_match_pca_on_a_sphere():
     given = float(lmm.area(points, lmm.build_rings(points, normals=points)))
     assert abs(given / (4 * np.pi) - 1) < 0.003
     assert abs(given - pca) / pca < 1e-3
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_given_normals_on_random_ellipsoids(seed):
+    # Random axes in [0.3, 1]: every ring closes, the area and volume have the inscribed
+    # polyhedron's small deficit (measured 0.23-0.33% and 0.48-0.67% at 2500 points), the
+    # normals' signs do not matter, and no ring is thin enough for the facing test.
+    rng = np.random.default_rng(seed)
+    axes = np.sort(rng.uniform(0.3, 1.0, 3))[::-1]
+    points = lmm.random_ellipsoid(2500, axes=tuple(axes), seed=seed)
+    normals = points / axes**2
+    area, volume = _ellipsoid_area(*axes), 4 / 3 * np.pi * np.prod(axes)
+    rings = lmm.build_rings(points, normals=normals)
+    assert rings.closed and rings.stats()["facing"] == 0
+    assert -0.005 < float(lmm.area(points, rings)) / area - 1 < 0
+    assert -0.01 < float(lmm.volume(points, rings)) / volume - 1 < 0
+    signs = np.where(rng.random((len(points), 1)) < 0.5, -1.0, 1.0)
+    flipped = lmm.build_rings(points, normals=normals * signs)
+    assert float(lmm.volume(points, flipped)) == pytest.approx(
+        float(lmm.volume(points, rings)), rel=1e-12
+    )

@@ -521,9 +521,8 @@ def section_shapes(data_dir: Path) -> dict:
         p = np.asarray(d["points"], dtype=np.float64)
         ref_a, ref_v = float(d["mesh_area"]), float(d["mesh_volume"])
         ra, _ = rl_area(p)
-        for label, normals in ((name, None), (f"{name}, mesh normals", "mesh")):
-            if normals == "mesh":
-                normals = vertex_normals(p, d["faces"])
+        mesh_normals = vertex_normals(p, d["faces"])
+        for label, normals in ((name, None), (f"{name}, mesh normals", mesh_normals)):
             try:
                 o = ours(p, volume=True, normals=normals)
             except Exception as exc:  # noqa: BLE001 - recorded in the table

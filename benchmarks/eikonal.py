@@ -557,33 +557,25 @@ def section_accuracy(quick: bool, out_dir: Path) -> dict:
 
 
 def plot_accuracy(raw, out_dir: Path) -> str:
-    plt = base.pyplot()
-    if plt is None:
-        return "No plot: matplotlib is not available."
     styles = {
         "circular": ("ours, circular (default)", "o-"),
         "planar": ("ours, planar", "s--"),
         "pp3d": ("potpourri3d PointCloudHeatSolver", "D-"),
     }
-    fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
-    for key, (label, style) in styles.items():
-        pts = [
-            (r["n"], r["errors"][key]["mean_abs"])
-            for r in raw
-            if isinstance(r["errors"][key], dict)
-        ]
-        if pts:
-            ax.loglog(*zip(*pts, strict=True), style, label=label)
-    ax.set_xlabel("N (i.i.d. random points on the unit sphere)")
-    ax.set_ylabel("mean |d - exact geodesic distance|")
-    ax.set_title("Distance from the north pole")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    out_dir.mkdir(parents=True, exist_ok=True)
+    series = {
+        label: (style, [(r["n"], r["errors"][key]["mean_abs"]) for r in raw
+                        if isinstance(r["errors"][key], dict)])
+        for key, (label, style) in styles.items()
+    }  # fmt: skip
     path = out_dir / "geodesic_random_sphere_error.png"
-    fig.savefig(path)
-    plt.close(fig)
+    if not base.loglog_plot(
+        series,
+        path,
+        xlabel="N (i.i.d. random points on the unit sphere)",
+        ylabel="mean |d - exact geodesic distance|",
+        title="Distance from the north pole",
+    ):
+        return "No plot: matplotlib is not available."
     return f"Plot: `{path.name}` (mean absolute error against N, log-log)."
 
 

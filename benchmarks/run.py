@@ -908,6 +908,31 @@ def pyplot():
     return plt
 
 
+def loglog_plot(series: dict, path: Path, *, xlabel: str, ylabel: str, title: str) -> bool:
+    """A log-log figure, written atomically to ``path``; False when matplotlib is missing.
+
+    ``series`` maps a label to ``(style, points)`` or ``(style, points, plot kwargs)``, with
+    ``points`` a list of ``(x, y)``; empty series are left out.
+    """
+    plt = pyplot()
+    if plt is None:
+        return False
+    fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
+    for label, (style, points, *kw) in series.items():
+        if points:
+            ax.loglog(*zip(*points, strict=True), style, label=label, **(kw[0] if kw else {}))
+    ax.set(xlabel=xlabel, ylabel=ylabel, title=title)
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name("tmp_" + path.name)
+    fig.savefig(tmp)
+    plt.close(fig)
+    os.replace(tmp, path)
+    return True
+
+
 def report_header(
     title: str, cmd: str, info: dict, total: float, sections: list[dict]
 ) -> list[str]:

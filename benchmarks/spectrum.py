@@ -449,36 +449,31 @@ def section_random(quick: bool, out_dir: Path) -> dict:
 
 def plot_random(raw: list, out_dir: Path) -> str:
     """Log-log E_max (lambda = 20) against N; returns a markdown line about the figure."""
-    plt = base.pyplot()
-    if plt is None:
-        return "No plot: matplotlib is not available."
     styles = {
         "ours": ("ours (defaults)", "o-"),
         "ours_select": ('ours, symmetrize="select"', "s--"),
         "ours_consistent": ("ours, lumped=False", "^:"),
         "rl": ("robust_laplacian", "D-"),
     }
-    fig, ax = plt.subplots(figsize=(5.5, 4.0), dpi=120)
-    for key, (label, style) in styles.items():
-        pts = [(r["n"], r["emax"][key]["4"]) for r in raw if isinstance(r["emax"][key], dict)]
-        if pts:
-            ax.loglog(*zip(*pts, strict=True), style, label=label)
-    ns = np.array([r["n"] for r in raw], dtype=float)
+    series = {
+        label: (style, [(r["n"], r["emax"][key]["4"]) for r in raw
+                        if isinstance(r["emax"][key], dict)])
+        for key, (label, style) in styles.items()
+    }  # fmt: skip
     first = raw[0]["emax"]["ours"]
     if isinstance(first, dict):
-        ax.loglog(ns, first["4"] * ns[0] / ns, "k-", lw=0.6, alpha=0.5, label="slope -1 (1/N)")
-    ax.set_xlabel("N (i.i.d. uniform points on the unit sphere)")
-    ax.set_ylabel("E_max for lambda = 20")
-    ax.set_title("Random sphere: Laplace-Beltrami eigenvalue error")
-    ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    out_dir.mkdir(parents=True, exist_ok=True)
+        n0 = raw[0]["n"]
+        line = [(r["n"], first["4"] * n0 / r["n"]) for r in raw]
+        series["slope -1 (1/N)"] = ("k-", line, {"lw": 0.6, "alpha": 0.5})
     path = out_dir / "random_sphere_convergence.png"
-    tmp = path.with_name("tmp_" + path.name)
-    fig.savefig(tmp)
-    plt.close(fig)
-    os.replace(tmp, path)
+    if not base.loglog_plot(
+        series,
+        path,
+        xlabel="N (i.i.d. uniform points on the unit sphere)",
+        ylabel="E_max for lambda = 20",
+        title="Random sphere: Laplace-Beltrami eigenvalue error",
+    ):
+        return "No plot: matplotlib is not available."
     return f"Plot: `{path.name}` (log-log E_max for lambda = 20 against N)."
 
 

@@ -806,10 +806,10 @@ def build_rings(
         retried = _repair_with_normals(pts, given, frames, idx[:, : kp + 1], ring, rebuild)
     verts, count, is_open, tie, certified, on_normal, k_used = ring
     verts = verts[:, : max(int(count.max()), 1)]
-    tris, mask, _ = _triangles_from_rings(verts, count, is_open)
+    # The mask and the list positions depend on the counts only, so they hold after reversal.
+    tris, mask, positions = _triangles_from_rings(verts, count, is_open)
     flip, conflict, labels = _orient_rings(pts, tris, mask, frames_oriented=normals is not None)
     verts = _reverse(verts, count, flip ^ _outward(pts, tris, mask, flip, labels)[labels])
-    tris, mask, positions = _triangles_from_rings(verts, count, is_open)
     in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
     neighbors, nmask, twin, in_ring, slots = _pattern(verts, in_tri, positions, mask)
     owner = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]

@@ -89,6 +89,11 @@ _BLOCK = 8192
 # radius; the threshold was chosen on cheburashka with its mesh's normals (eigenvalues 1..30
 # against FEM: 2.5% mean at -0.3, 1.7% at -0.6, 2.1% at -0.8; 2.7% with no filter).
 _FACING = -0.6
+# Ray hits closer than this (in ring edges) along the ray are one crossing of the surface;
+# measured on two spheres 0.15-0.6 spacings apart (rings left inward: 3-43 at 0.05 against 36-87
+# counting a third of the hits, 3000 points each).
+_SAME_HEIGHT = 0.05
+_VOTE_ROUNDS = 50  # cap of the majority rounds that reconcile ray votes with shared triangles
 
 
 @dataclasses.dataclass(frozen=True)
@@ -290,7 +295,7 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
     return np.linalg.norm(total, axis=(1, 2)) / np.maximum(each, 1e-300)
 
 
-def _orient_rings(points, tris, mask, frames_oriented: bool = False):
+def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None):
     """Choose each ring's orientation so that rings sharing a triangle traverse it alike.
 
     Rings come out counter-clockwise in their own PCA frame, whose sign is arbitrary. Two rings
@@ -300,7 +305,15 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False):
     the "shares a triangle" graph, with path products by pointer jumping (no sequential
     traversal). Works in any ambient dimension. With ``frames_oriented`` (frames from
     given normals, which are usually oriented already) the rings are left as they are when
-    that disagrees less than the propagated choice. Returns ``(flip, conflict, labels)``:
+    that disagrees less than the propagated choice.
+
+    Where rings disagree, relative signs alone can settle a whole part the wrong way: rings
+    that cross a gap thinner than the sampling tie the two faces together, and on cheburashka
+    a whole ear came out inward with only 78 disagreeing pairs to show for it. ``votes()``, if
+    given, returns an absolute opinion per ring (+1 keep, -1 reverse, 0 none; see
+    :func:`_ray_votes`); then the signs are also improved by majority rounds, each ring taking
+    the sign its vote and its neighbours' shared triangles favour, and kept if that disagrees
+    less, counting triangles and votes alike. Returns ``(flip, conflict, labels)``:
     rings to reverse, rings that still disagree with a neighbour (non-orientable surface or
     inconsistent rings), and the connected component of each point.
     """
@@ -362,10 +375,106 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False):
         sign, bad = signs(tree.row, tree.col)
     if frames_oriented and np.count_nonzero(rel < 0) <= np.count_nonzero(bad):
         sign, bad = np.ones(n_pts), rel < 0
+    if bad.any() and votes is not None:
+        vote = votes()
+        cost = lambda s: np.count_nonzero(s[a] * s[b] * rel < 0) + np.count_nonzero(vote * s < 0)  # noqa: E731
+        trial = np.where(vote != 0, vote, sign)
+        for _ in range(_VOTE_ROUNDS):
+            field = vote + np.bincount(pa, agree * trial[pb], n_pts)
+            field += np.bincount(pb, agree * trial[pa], n_pts)
+            new = np.where(field > 0, 1.0, np.where(field < 0, -1.0, trial))
+            if np.array_equal(new, trial):
+                break
+            trial = new
+        if cost(trial) < cost(sign):
+            sign, bad = trial, trial[a] * trial[b] * rel < 0
     conflict = np.zeros(n_pts, bool)
     conflict[a[bad]] = True
     conflict[b[bad]] = True
     return sign < 0, conflict, labels
+
+
+def _ray_votes(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """Whether each ring, as listed, faces out of a closed surface in R^3, by ray parity.
+
+    From each point, rays run both ways along the coordinate axes within 60 degrees of its
+    ring's normal (steep enough to miss the ring's own neighbourhood). The number of times a
+    ray crosses the surface (the ring triangles it passes through, those at one height counted
+    once) is even from outside a closed surface and odd from inside, whatever the orientation
+    of the triangles. Triangles of the point itself are left out, so the far face of a thin
+    part still counts. Returns per ring +1 (the normal side is outside), -1 (inside) or 0 (no
+    ray pair says, e.g. on an open surface). Square columns along the axis bin the triangles by
+    their bounding boxes, so each ray meets only those near its line.
+    """
+    p = points[tris]
+    normal = (np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]) * mask[..., None]).sum(1)
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    steep = (np.abs(normal) >= 0.5 * length) & (length > 0)
+    t = tris[mask]
+    v = points[t]  # (E, 3, 3)
+    edge = np.median(np.linalg.norm(v[:, 1] - v[:, 0], axis=1))
+    votes = np.zeros(len(points), np.int64)
+    for d in range(3):
+        rays = np.flatnonzero(steep[:, d])
+        if rays.size == 0:
+            continue
+        # Columns of the size of a ring edge, coarser if long triangles would each meet many.
+        uv, cell = [c for c in range(3) if c != d], edge
+        while True:
+            lo = np.floor(v[:, :, uv].min(axis=1) / cell).astype(np.int64)
+            hi = np.floor(v[:, :, uv].max(axis=1) / cell).astype(np.int64)
+            per = (hi - lo + 1).prod(axis=1)
+            if per.sum() <= 16 * len(t):
+                break
+            cell *= 2
+        base, span = lo.min(axis=0), hi.max(axis=0) - lo.min(axis=0) + 1
+        nx = hi[:, 0] - lo[:, 0] + 1
+        tri_id = np.repeat(np.arange(t.shape[0]), per)
+        k = np.arange(tri_id.size) - np.repeat(np.cumsum(per) - per, per)
+        col = lo[tri_id] - base + np.stack([k % nx[tri_id], k // nx[tri_id]], axis=1)
+        key = col[:, 0] * span[1] + col[:, 1]
+        srt = np.argsort(key, kind="stable")
+        key, tri_id = key[srt], tri_id[srt]
+
+        def crossings(rows, d=d, uv=uv, cell=cell, base=base, span=span, key=key, tri_id=tri_id):
+            q = points[rows]
+            qc = np.floor(q[:, uv] / cell).astype(np.int64) - base
+            inside = (qc >= 0).all(axis=1) & (qc < span).all(axis=1)
+            qkey = np.where(inside, qc[:, 0] * span[1] + qc[:, 1], -1)
+            start = np.searchsorted(key, qkey)
+            n_cand = np.searchsorted(key, qkey, side="right") - start
+            ray = np.repeat(np.arange(rows.size), n_cand)
+            cand = tri_id[
+                np.repeat(start - (np.cumsum(n_cand) - n_cand), n_cand) + np.arange(ray.size)
+            ]
+            # Barycentric coordinates of the ray's foot in the triangle's projection.
+            c0, e1, e2 = v[cand, 0], v[cand, 1] - v[cand, 0], v[cand, 2] - v[cand, 0]
+            f = q[ray] - c0
+            det = e1[:, uv[0]] * e2[:, uv[1]] - e1[:, uv[1]] * e2[:, uv[0]]
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s = (f[:, uv[0]] * e2[:, uv[1]] - f[:, uv[1]] * e2[:, uv[0]]) / det
+                r = (e1[:, uv[0]] * f[:, uv[1]] - e1[:, uv[1]] * f[:, uv[0]]) / det
+            hit = (det != 0) & (s >= 0) & (r >= 0) & (s + r <= 1)
+            hit &= (t[cand] != rows[ray, None]).all(axis=1)
+            # Hits at one height are one crossing, since a place is covered by several rings;
+            # the two faces of a thin part are much farther apart than the tolerance.
+            ray, height = ray[hit], ((s * e1[:, d] + r * e2[:, d]) - f[:, d])[hit]
+            srt = np.lexsort((height, ray))
+            ray, height = ray[srt], height[srt]
+            above = height > 0
+            crossing = np.ones(ray.size, bool)
+            crossing[1:] = (
+                (ray[1:] != ray[:-1])
+                | (above[1:] != above[:-1])
+                | (np.diff(height) > _SAME_HEIGHT * edge)
+            )
+            odd_up = np.bincount(ray[crossing & above], minlength=rows.size) % 2 == 1
+            odd_down = np.bincount(ray[crossing & ~above], minlength=rows.size) % 2 == 1
+            return np.where(~odd_up & odd_down, 1, 0) - np.where(odd_up & ~odd_down, 1, 0)
+
+        vote = np.concatenate(_in_blocks(crossings, rays.size, rays))
+        votes[rays] += np.where(normal[rays, d] > 0, vote, -vote)
+    return np.sign(votes)
 
 
 # --------------------------------------------------------------------------------------------
@@ -808,7 +917,13 @@ def build_rings(
     verts = verts[:, : max(int(count.max()), 1)]
     # The mask and the list positions depend on the counts only, so they hold after reversal.
     tris, mask, positions = _triangles_from_rings(verts, count, is_open)
-    flip, conflict, labels = _orient_rings(pts, tris, mask, frames_oriented=normals is not None)
+    flip, conflict, labels = _orient_rings(
+        pts,
+        tris,
+        mask,
+        frames_oriented=normals is not None,
+        votes=(lambda: _ray_votes(pts, tris, mask)) if dim == 3 else None,
+    )
     verts = _reverse(verts, count, flip ^ _outward(pts, tris, mask, flip, labels)[labels])
     in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
     neighbors, nmask, twin, in_ring, slots = _pattern(verts, in_tri, positions, mask)

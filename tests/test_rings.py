@@ -119,6 +119,23 @@ def test_two_components_each_outward():
     assert float(lmm.volume(points, rings)) == pytest.approx(expected, rel=1e-9)
 
 
+def test_touching_spheres_both_outward():
+    # Two spheres a third of a spacing apart: rings across the gap tie them into one
+    # component, and relative orientation alone turned one whole sphere inward (volume -100%).
+    # Ray parity votes keep both outward; only rings at the contact can stay wrong.
+    a, b = lmm.random_sphere(3000, seed=1), lmm.random_sphere(3000, seed=2)
+    points = np.concatenate([a, b + np.array([2.02, 0, 0])])
+    rings = lmm.build_rings(points)
+    assert rings.n_components == 1 and rings.closed
+    tris, mask = np.asarray(rings.triangles), np.asarray(rings.triangle_mask)
+    p = points[tris]
+    normal = (np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]) * mask[..., None]).sum(1)
+    centre = np.where(np.arange(6000)[:, None] < 3000, 0.0, np.array([2.02, 0, 0]))
+    inward = np.einsum("ij,ij->i", normal, points - centre) < 0
+    assert inward[:3000].sum() <= 40 and inward[3000:].sum() <= 40
+    assert float(lmm.volume(points, rings)) == pytest.approx(8 * np.pi / 3, rel=0.01)
+
+
 def test_rings_is_a_pytree(ico10):
     points, rings = ico10
     leaves, treedef = jax.tree_util.tree_flatten(rings)

@@ -57,6 +57,8 @@ PAPER_TORUS = {
 }
 RANDOM_SIZES = (2000, 4000, 8000, 16000)
 RANDOM_SEED = 0
+TOUCH_N = 3000  # points per sphere of section 3c
+TOUCH_GAPS = (0.01, 0.02, 0.04)
 DIAG_SIZES = (16000, 32000)
 SPEED_SIZES = (100_000, 1_000_000)
 SHAPES = ("spot", "cheburashka")
@@ -504,6 +506,66 @@ def missing_data(key: str, head: str, data_dir: Path) -> dict:
     """The section that stands in for one needing ``../shared/data`` when it is absent."""
     note = f"Skipped: the data folder `{data_dir}` does not exist (it is not in the repo)."
     return {"key": key, "markdown": f"{head}\n\n{note}", "raw": None, "skipped": note}
+
+
+def section_touching() -> dict:
+    """Two unit spheres closer than their spacing: rings across the gap (orientation)."""
+    import lmm_jax as lmm
+
+    a, b = lmm.random_sphere(TOUCH_N, seed=1), lmm.random_sphere(TOUCH_N, seed=2)
+    raw, rows = [], []
+    notes = Footnotes()
+    for gap in TOUCH_GAPS:
+        shift = np.array([2.0 + gap, 0.0, 0.0])
+        p = np.concatenate([a, b + shift])
+        o = ours(p, volume=True)
+        rings = lmm.build_rings(p)
+        tris, mask = np.asarray(rings.triangles), np.asarray(rings.triangle_mask)
+        t = p[tris]
+        normal = (np.cross(t[:, :, 1] - t[:, :, 0], t[:, :, 2] - t[:, :, 0]) * mask[..., None]).sum(
+            1
+        )
+        centre = np.where(np.arange(len(p))[:, None] < TOUCH_N, 0.0, shift)
+        inward = np.einsum("ij,ij->i", normal, p - centre) < 0
+        ra, _ = rl_area(p)
+        per_sphere = [int(inward[:TOUCH_N].sum()), int(inward[TOUCH_N:].sum())]
+        raw.append(dict(gap=gap, n=len(p), ours=o, rl_area=ra, inward=per_sphere))
+        rows.append(
+            [
+                gap,
+                f"{gap / np.sqrt(SPHERE_AREA / TOUCH_N):.2f}",
+                pct(rel(o["area"], 2 * SPHERE_AREA)),
+                notes.cell(ra, lambda x: pct(rel(x, 2 * SPHERE_AREA))),
+                notes.cell(o["volume_tetra"], lambda x: pct(rel(x, 2 * SPHERE_VOLUME))),
+                f"{per_sphere[0]} + {per_sphere[1]}",
+                o["rings"]["orientation_conflicts"],
+            ]
+        )
+    text = [
+        "### 3c. Two touching spheres (orientation across a thin gap)",
+        "",
+        f"`lmm.random_sphere({TOUCH_N}, seed=1)` and `seed=2`, the second moved by 2 + gap "
+        "along x. Rings reach across the gap and join the spheres into one component. "
+        "Truth: twice the sphere's area and volume. 'Inward rings' counts, per sphere, the "
+        "rings whose normal points to that sphere's centre. At commit 1814747, before the ray "
+        "parity votes, one whole sphere came out inward here (volume -100%).",
+        "",
+        md_table(
+            [
+                "gap",
+                "gap / spacing",
+                "ours area err",
+                "RL area err",
+                "ours vol err (tetra)",
+                "inward rings",
+                "orientation conflicts",
+            ],
+            rows,
+        ),
+    ]
+    if notes.items:
+        text += [""] + notes.lines()
+    return {"key": "touching_spheres", "markdown": "\n".join(text), "raw": raw}
 
 
 def section_shapes(data_dir: Path) -> dict:
@@ -992,6 +1054,7 @@ def main(argv=None) -> int:
         ("flat_torus", section_torus),
         ("sphere_random", section_random),
         ("rl_diagnosis", section_rl_diagnosis),
+        ("touching_spheres", section_touching),
         ("real_shapes", lambda: section_shapes(args.data)),
         ("speed", lambda: section_speed(args.quick)),
     ]

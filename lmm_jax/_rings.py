@@ -851,7 +851,10 @@ def build_rings(
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
-        :class:`Rings`, consistently oriented (outward for closed surfaces in R^3).
+        :class:`Rings`, consistently oriented (outward for closed surfaces in R^3). Where rings
+        disagree (e.g. across a gap thinner than the sampling), R^3 rings also vote by ray
+        parity for the side that is outside, so a part tied to the rest by such rings does
+        not come out inward; rings that still disagree are flagged ``REPAIR_ORIENTATION``.
 
     Raises:
         TypeError: non-real or non-numeric points, non-integer ``k``.

@@ -403,78 +403,117 @@ def _ray_votes(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.nda
     once) is even from outside a closed surface and odd from inside, whatever the orientation
     of the triangles. Triangles of the point itself are left out, so the far face of a thin
     part still counts. Returns per ring +1 (the normal side is outside), -1 (inside) or 0 (no
-    ray pair says, e.g. on an open surface). Square columns along the axis bin the triangles by
-    their bounding boxes, so each ray meets only those near its line.
+    ray pair says, e.g. on an open surface).
     """
     p = points[tris]
     normal = (np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]) * mask[..., None]).sum(1)
     length = np.linalg.norm(normal, axis=1, keepdims=True)
     steep = (np.abs(normal) >= 0.5 * length) & (length > 0)
-    t = tris[mask]
-    v = points[t]  # (E, 3, 3)
-    edge = np.median(np.linalg.norm(v[:, 1] - v[:, 0], axis=1))
+    # Each triangle once (a place covered by several rings is one crossing anyway); its
+    # orientation does not matter to the crossing test.
+    t = np.sort(tris[mask], axis=1)
+    t = t[np.lexsort(t.T[::-1])]
+    t = t[np.concatenate([[True], (t[1:] != t[:-1]).any(axis=1)])]
     votes = np.zeros(len(points), np.int64)
     for d in range(3):
         rays = np.flatnonzero(steep[:, d])
-        if rays.size == 0:
-            continue
+        if rays.size:
+            columns = _Columns.build(points, t, d)
+            vote = np.concatenate(_in_blocks(columns.votes, rays.size, rays))
+            votes[rays] += np.where(normal[rays, d] > 0, vote, -vote)
+    return np.sign(votes)
+
+
+@dataclasses.dataclass
+class _Columns:
+    """Triangles binned by square columns along axis ``d``, for the rays of :func:`_ray_votes`.
+
+    Each triangle is in the columns its bounding box meets. Its data are flat arrays in the
+    plane across the axis (origin ``o``, edges ``e1``, ``e2``, inverse determinant; heights
+    ``z``), so that the candidates of many rays are cheap to gather.
+    """
+
+    points: np.ndarray
+    tris: np.ndarray
+    d: int
+    plane: tuple[int, int]
+    cell: float
+    edge: float
+    base: np.ndarray
+    span: np.ndarray
+    key: np.ndarray  # sorted column of each (column, triangle) entry
+    tri_id: np.ndarray
+    flat: tuple  # ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2
+
+    @classmethod
+    def build(cls, points: np.ndarray, tris: np.ndarray, d: int) -> _Columns:
+        v = points[tris]  # (E, 3, 3)
+        a, b = [c for c in range(3) if c != d]
+        ou, ov = v[:, 0, a], v[:, 0, b]
+        e1u, e1v, e2u, e2v = v[:, 1, a] - ou, v[:, 1, b] - ov, v[:, 2, a] - ou, v[:, 2, b] - ov
+        det = e1u * e2v - e1v * e2u
+        crossable = np.flatnonzero(det != 0)  # a ray along the axis cannot cross edge-on ones
+        inv_det = np.zeros_like(det)
+        inv_det[crossable] = 1.0 / det[crossable]
+        z = v[:, 0, d], v[:, 1, d] - v[:, 0, d], v[:, 2, d] - v[:, 0, d]
         # Columns of the size of a ring edge, coarser if long triangles would each meet many.
-        uv, cell = [c for c in range(3) if c != d], edge
+        edge = cell = float(np.median(np.linalg.norm(v[:, 1] - v[:, 0], axis=1)))
+        box = v[crossable][:, :, [a, b]]
         while True:
-            lo = np.floor(v[:, :, uv].min(axis=1) / cell).astype(np.int64)
-            hi = np.floor(v[:, :, uv].max(axis=1) / cell).astype(np.int64)
+            lo = np.floor(box.min(axis=1) / cell).astype(np.int64)
+            hi = np.floor(box.max(axis=1) / cell).astype(np.int64)
             per = (hi - lo + 1).prod(axis=1)
-            if per.sum() <= 16 * len(t):
+            if per.sum() <= 16 * len(tris):
                 break
             cell *= 2
         base, span = lo.min(axis=0), hi.max(axis=0) - lo.min(axis=0) + 1
-        nx = hi[:, 0] - lo[:, 0] + 1
-        tri_id = np.repeat(np.arange(t.shape[0]), per)
-        k = np.arange(tri_id.size) - np.repeat(np.cumsum(per) - per, per)
-        col = lo[tri_id] - base + np.stack([k % nx[tri_id], k // nx[tri_id]], axis=1)
+        entry = np.repeat(np.arange(crossable.size), per)
+        k = np.arange(entry.size) - np.repeat(np.cumsum(per) - per, per)
+        nx = (hi[:, 0] - lo[:, 0] + 1)[entry]
+        col = lo[entry] - base + np.stack([k % nx, k // nx], axis=1)
         key = col[:, 0] * span[1] + col[:, 1]
         srt = np.argsort(key, kind="stable")
-        key, tri_id = key[srt], tri_id[srt]
+        flat = (ou, ov, e1u, e1v, e2u, e2v, inv_det, *z)
+        return cls(
+            points, tris, d, (a, b), cell, edge, base, span, key[srt], crossable[entry[srt]], flat
+        )
 
-        def crossings(rows, d=d, uv=uv, cell=cell, base=base, span=span, key=key, tri_id=tri_id):
-            q = points[rows]
-            qc = np.floor(q[:, uv] / cell).astype(np.int64) - base
-            inside = (qc >= 0).all(axis=1) & (qc < span).all(axis=1)
-            qkey = np.where(inside, qc[:, 0] * span[1] + qc[:, 1], -1)
-            start = np.searchsorted(key, qkey)
-            n_cand = np.searchsorted(key, qkey, side="right") - start
-            ray = np.repeat(np.arange(rows.size), n_cand)
-            cand = tri_id[
-                np.repeat(start - (np.cumsum(n_cand) - n_cand), n_cand) + np.arange(ray.size)
-            ]
-            # Barycentric coordinates of the ray's foot in the triangle's projection.
-            c0, e1, e2 = v[cand, 0], v[cand, 1] - v[cand, 0], v[cand, 2] - v[cand, 0]
-            f = q[ray] - c0
-            det = e1[:, uv[0]] * e2[:, uv[1]] - e1[:, uv[1]] * e2[:, uv[0]]
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = (f[:, uv[0]] * e2[:, uv[1]] - f[:, uv[1]] * e2[:, uv[0]]) / det
-                r = (e1[:, uv[0]] * f[:, uv[1]] - e1[:, uv[1]] * f[:, uv[0]]) / det
-            hit = (det != 0) & (s >= 0) & (r >= 0) & (s + r <= 1)
-            hit &= (t[cand] != rows[ray, None]).all(axis=1)
-            # Hits at one height are one crossing, since a place is covered by several rings;
-            # the two faces of a thin part are much farther apart than the tolerance.
-            ray, height = ray[hit], ((s * e1[:, d] + r * e2[:, d]) - f[:, d])[hit]
-            srt = np.lexsort((height, ray))
-            ray, height = ray[srt], height[srt]
-            above = height > 0
-            crossing = np.ones(ray.size, bool)
-            crossing[1:] = (
-                (ray[1:] != ray[:-1])
-                | (above[1:] != above[:-1])
-                | (np.diff(height) > _SAME_HEIGHT * edge)
-            )
-            odd_up = np.bincount(ray[crossing & above], minlength=rows.size) % 2 == 1
-            odd_down = np.bincount(ray[crossing & ~above], minlength=rows.size) % 2 == 1
-            return np.where(~odd_up & odd_down, 1, 0) - np.where(odd_up & ~odd_down, 1, 0)
-
-        vote = np.concatenate(_in_blocks(crossings, rays.size, rays))
-        votes[rays] += np.where(normal[rays, d] > 0, vote, -vote)
-    return np.sign(votes)
+    def votes(self, rows: np.ndarray) -> np.ndarray:
+        """+1 / -1 / 0 for the rays from ``rows`` along the axis: outside above and inside
+        below / the reverse / neither."""
+        (a, b), (ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2) = self.plane, self.flat
+        q = self.points[rows]
+        qc = np.floor(q[:, [a, b]] / self.cell).astype(np.int64) - self.base
+        inside = (qc >= 0).all(axis=1) & (qc < self.span).all(axis=1)
+        qkey = np.where(inside, qc[:, 0] * self.span[1] + qc[:, 1], -1)
+        start = np.searchsorted(self.key, qkey)
+        n_cand = np.searchsorted(self.key, qkey, side="right") - start
+        ray = np.repeat(np.arange(rows.size), n_cand)
+        offset = np.repeat(start - (np.cumsum(n_cand) - n_cand), n_cand)
+        cand = self.tri_id[offset + np.arange(ray.size)]
+        # Barycentric coordinates of the ray's foot in the triangle's projection.
+        fu, fv = q[ray, a] - ou[cand], q[ray, b] - ov[cand]
+        s = (fu * e2v[cand] - fv * e2u[cand]) * inv_det[cand]
+        r = (e1u[cand] * fv - e1v[cand] * fu) * inv_det[cand]
+        hit = (s >= 0) & (r >= 0) & (s + r <= 1)
+        ray, cand, s, r = ray[hit], cand[hit], s[hit], r[hit]
+        keep = (self.tris[cand] != rows[ray, None]).all(axis=1)  # not the point's own triangles
+        ray, cand, s, r = ray[keep], cand[keep], s[keep], r[keep]
+        # Hits at one height are one crossing (triangles of different rings over one place);
+        # the two faces of a thin part are much farther apart than the tolerance.
+        height = z0[cand] + s * z1[cand] + r * z2[cand] - q[ray, self.d]
+        srt = np.lexsort((height, ray))
+        ray, height = ray[srt], height[srt]
+        above = height > 0
+        crossing = np.ones(ray.size, bool)
+        crossing[1:] = (
+            (ray[1:] != ray[:-1])
+            | (above[1:] != above[:-1])
+            | (np.diff(height) > _SAME_HEIGHT * self.edge)
+        )
+        odd_up = np.bincount(ray[crossing & above], minlength=rows.size) % 2 == 1
+        odd_down = np.bincount(ray[crossing & ~above], minlength=rows.size) % 2 == 1
+        return (~odd_up & odd_down).astype(np.int64) - (odd_up & ~odd_down)
 
 
 # --------------------------------------------------------------------------------------------

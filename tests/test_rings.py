@@ -134,6 +134,11 @@ def test_touching_spheres_both_outward():
     inward = np.einsum("ij,ij->i", normal, points - centre) < 0
     assert inward[:3000].sum() <= 40 and inward[3000:].sum() <= 40
     assert float(lmm.volume(points, rings)) == pytest.approx(8 * np.pi / 3, rel=0.01)
+    # The rays run along the coordinate axes, but the outcome does not depend on the pose.
+    q, _ = np.linalg.qr(np.random.default_rng(5).normal(size=(3, 3)))
+    moved = 3.0 * points @ q.T + np.array([1e3, -5.0, 7.0])
+    volume = float(lmm.volume(moved, lmm.build_rings(moved)))
+    assert volume == pytest.approx(27 * 8 * np.pi / 3, rel=0.01)
 
 
 def test_rings_is_a_pytree(ico10):

@@ -346,6 +346,7 @@ def _info(args: argparse.Namespace, progress: _Progress) -> int:
         ("on_normal", lmm.REPAIR_ON_NORMAL),
         ("pca_frame", lmm.REPAIR_PCA_FRAME),
         ("facing", lmm.REPAIR_FACING),
+        ("ray_parity", lmm.REPAIR_RAY_PARITY),
     ]
     _row(
         "repairs",
@@ -599,9 +600,10 @@ def _parser() -> argparse.ArgumentParser:
         "statistics (rings.stats()), how many points needed each repair (ties: a cocircular "
         "tie decided by the global rule; uncertified: a farther point could still change the "
         "ring; orientation: the ring disagrees with a neighbour, a non-orientable or folded "
-        "surface; on_normal: a neighbour on the normal line was left out; with --normals, "
-        "pca_frame: the ring closed only in the PCA plane, facing: neighbours whose normals "
-        "face away were left out), open rings, "
+        "surface; on_normal: a neighbour on the normal line was left out; ray_parity: the "
+        "ring's side was decided by ray parity against its neighbours, where rings cross a "
+        "thin gap; with --normals, pca_frame: the ring closed only in the PCA plane, facing: "
+        "neighbours whose normals face away were left out), open rings, "
         "connected components, the area, and the volume when the surface is closed and in R^3."
         "\n\n" + _FORMATS_HELP,
     )

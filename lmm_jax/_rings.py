@@ -57,6 +57,7 @@ __all__ = [
     "REPAIR_ON_NORMAL",
     "REPAIR_PCA_FRAME",
     "REPAIR_FACING",
+    "REPAIR_RAY_PARITY",
 ]
 
 # Bits of ``Rings.repairs``.
@@ -66,6 +67,7 @@ REPAIR_ORIENTATION = 4  # lists a shared triangle against a neighbour (non-orien
 REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out of the ring
 REPAIR_PCA_FRAME = 16  # open in the plane of the given normal, closed in the PCA plane
 REPAIR_FACING = 32  # neighbours whose given normals face the other way were left out
+REPAIR_RAY_PARITY = 64  # its side was decided by ray parity against its neighbours' propagation
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
@@ -121,7 +123,7 @@ class Rings:
         boundary: ``(N,)`` bool, true where the ring is open (a boundary point).
         repairs: ``(N,)`` uint8 bitmask of what construction had to decide or repair:
             ``REPAIR_TIE``, ``REPAIR_UNCERTIFIED``, ``REPAIR_ORIENTATION``, ``REPAIR_ON_NORMAL``,
-            ``REPAIR_PCA_FRAME``, ``REPAIR_FACING``.
+            ``REPAIR_PCA_FRAME``, ``REPAIR_FACING``, ``REPAIR_RAY_PARITY``.
         k: ``(N,)`` int32 neighbours used per point.
         knn: ``(N, k_pca)`` the PCA neighbourhood of each point (for PCA normals).
         n_points, dim: the cloud's shape ``(N, n)``; static under ``jit``.
@@ -208,6 +210,7 @@ class Rings:
             "on_normal": int(np.count_nonzero(repairs & REPAIR_ON_NORMAL)),
             "pca_frame": int(np.count_nonzero(repairs & REPAIR_PCA_FRAME)),
             "facing": int(np.count_nonzero(repairs & REPAIR_FACING)),
+            "ray_parity": int(np.count_nonzero(repairs & REPAIR_RAY_PARITY)),
             "one_sided_edges": float(one_sided.sum() / max(mask.sum(), 1)),
         }
 
@@ -313,9 +316,10 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None)
     given, returns an absolute opinion per ring (+1 keep, -1 reverse, 0 none; see
     :func:`_ray_votes`); then the signs are also improved by majority rounds, each ring taking
     the sign its vote and its neighbours' shared triangles favour, and kept if that disagrees
-    less, counting triangles and votes alike. Returns ``(flip, conflict, labels)``:
+    less, counting triangles and votes alike. Returns ``(flip, conflict, labels, voted)``:
     rings to reverse, rings that still disagree with a neighbour (non-orientable surface or
-    inconsistent rings), and the connected component of each point.
+    inconsistent rings), the connected component of each point, and the rings whose side the
+    votes decided against the propagated signs.
     """
     n_pts = points.shape[0]
     t = tris[mask].astype(np.int64)  # (E, 3) with the owner first
@@ -375,6 +379,7 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None)
         sign, bad = signs(tree.row, tree.col)
     if frames_oriented and np.count_nonzero(rel < 0) <= np.count_nonzero(bad):
         sign, bad = np.ones(n_pts), rel < 0
+    voted = np.zeros(n_pts, bool)
     if bad.any() and votes is not None:
         vote = votes()
         cost = lambda s: np.count_nonzero(s[a] * s[b] * rel < 0) + np.count_nonzero(vote * s < 0)  # noqa: E731
@@ -387,11 +392,14 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None)
                 break
             trial = new
         if cost(trial) < cost(sign):
+            # The sign of a whole component is free, so the votes changed the smaller part.
+            changed = trial != sign
+            voted = changed ^ (np.bincount(labels, changed) > np.bincount(labels) / 2)[labels]
             sign, bad = trial, trial[a] * trial[b] * rel < 0
     conflict = np.zeros(n_pts, bool)
     conflict[a[bad]] = True
     conflict[b[bad]] = True
-    return sign < 0, conflict, labels
+    return sign < 0, conflict, labels, voted
 
 
 def _ray_votes(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -846,7 +854,7 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     # vertex facing away, without such candidates. Other rings cannot change (dropping points
     # that are not ring vertices keeps the hull), and a ring that would open keeps its form.
     tris, mask, _ = _triangles_from_rings(ring[0], ring[1], ring[2])
-    flip, _, labels = _orient_rings(pts, tris, mask)
+    flip, _, labels, _ = _orient_rings(pts, tris, mask)
     flipped = np.bincount(labels, weights=flip) / np.bincount(labels)
     if np.any(np.minimum(flipped, 1 - flipped) > 0.01):
         return retried
@@ -893,7 +901,8 @@ def build_rings(
         :class:`Rings`, consistently oriented (outward for closed surfaces in R^3). Where rings
         disagree (e.g. across a gap thinner than the sampling), R^3 rings also vote by ray
         parity for the side that is outside, so a part tied to the rest by such rings does
-        not come out inward; rings that still disagree are flagged ``REPAIR_ORIENTATION``.
+        not come out inward (``REPAIR_RAY_PARITY`` marks the rings so turned); rings that
+        still disagree are flagged ``REPAIR_ORIENTATION``.
 
     Raises:
         TypeError: non-real or non-numeric points, non-integer ``k``.
@@ -959,7 +968,7 @@ def build_rings(
     verts = verts[:, : max(int(count.max()), 1)]
     # The mask and the list positions depend on the counts only, so they hold after reversal.
     tris, mask, positions = _triangles_from_rings(verts, count, is_open)
-    flip, conflict, labels = _orient_rings(
+    flip, conflict, labels, voted = _orient_rings(
         pts,
         tris,
         mask,
@@ -977,6 +986,7 @@ def build_rings(
         tie * REPAIR_TIE
         + (~certified & ~is_open) * REPAIR_UNCERTIFIED
         + conflict * REPAIR_ORIENTATION
+        + voted * REPAIR_RAY_PARITY
         + on_normal * REPAIR_ON_NORMAL
         + retried
     ).astype(np.uint8)

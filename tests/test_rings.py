@@ -114,7 +114,7 @@ def test_two_components_each_outward():
     a = lmm.icosphere(6)
     points = np.concatenate([a, 0.5 * a + np.array([5.0, 0, 0])])
     rings = lmm.build_rings(points)
-    assert rings.closed
+    assert rings.closed and rings.stats()["ray_parity"] == 0
     expected = (1 + 0.125) * float(lmm.volume(a, lmm.build_rings(a)))
     assert float(lmm.volume(points, rings)) == pytest.approx(expected, rel=1e-9)
 
@@ -133,6 +133,9 @@ def test_touching_spheres_both_outward():
     centre = np.where(np.arange(6000)[:, None] < 3000, 0.0, np.array([2.02, 0, 0]))
     inward = np.einsum("ij,ij->i", normal, points - centre) < 0
     assert inward[:3000].sum() <= 40 and inward[3000:].sum() <= 40
+    # The propagation had settled one sphere inward: the votes turned it (and say so).
+    turned = (np.asarray(rings.repairs) & lmm.REPAIR_RAY_PARITY) != 0
+    assert max(turned[:3000].sum(), turned[3000:].sum()) > 2900 and turned.sum() < 3100
     assert float(lmm.volume(points, rings)) == pytest.approx(8 * np.pi / 3, rel=0.01)
     # The rays run along the coordinate axes, but the outcome does not depend on the pose.
     q, _ = np.linalg.qr(np.random.default_rng(5).normal(size=(3, 3)))

@@ -144,6 +144,31 @@ def test_touching_spheres_both_outward():
     assert volume == pytest.approx(27 * 8 * np.pi / 3, rel=0.01)
 
 
+def test_ray_votes_tell_outside_from_inside(ico10):
+    """The ray-parity votes alone: +1 for outward rings of a closed surface, -1 once reversed,
+    never a wrong side on an open cap (rays may leave through the hole: no vote), none on a
+    plane (every ray leaves both ways)."""
+    from lmm_jax._rings import _ray_votes
+
+    rng = np.random.default_rng(0)
+    u, v = rng.uniform(0, 2 * np.pi, (2, 6000))
+    torus = np.stack(
+        [(1 + 0.4 * np.cos(v)) * np.cos(u), (1 + 0.4 * np.cos(v)) * np.sin(u), 0.4 * np.sin(v)], 1
+    )
+    clouds = [ico10[0], torus, lmm.random_hemisphere(2000, seed=4), lmm.planar_grid(30)]
+    votes = {}
+    for name, points in zip(("ico", "torus", "cap", "plane"), clouds, strict=True):
+        rings = lmm.build_rings(points)
+        tris, mask = np.asarray(rings.triangles), np.asarray(rings.triangle_mask)
+        vote = _ray_votes(points, tris, mask)
+        np.testing.assert_array_equal(_ray_votes(points, tris[:, :, [0, 2, 1]], mask), -vote)
+        votes[name] = vote
+    assert np.all(votes["ico"] == 1)
+    assert np.all(votes["torus"] >= 0) and np.mean(votes["torus"] == 1) > 0.99  # measured 5994/6000
+    assert np.all(votes["cap"] >= 0) and np.mean(votes["cap"] == 1) > 0.7  # measured 0.83
+    assert np.all(votes["plane"] == 0)
+
+
 def test_rings_is_a_pytree(ico10):
     points, rings = ico10
     leaves, treedef = jax.tree_util.tree_flatten(rings)

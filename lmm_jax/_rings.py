@@ -382,7 +382,10 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None)
     voted = np.zeros(n_pts, bool)
     if bad.any() and votes is not None:
         vote = votes()
-        cost = lambda s: np.count_nonzero(s[a] * s[b] * rel < 0) + np.count_nonzero(vote * s < 0)  # noqa: E731
+
+        def cost(s):  # shared triangles and votes that disagree with the signs s
+            return np.count_nonzero(s[a] * s[b] * rel < 0) + np.count_nonzero(vote * s < 0)
+
         trial = np.where(vote != 0, vote, sign)
         for _ in range(_VOTE_ROUNDS):
             field = vote + np.bincount(pa, agree * trial[pb], n_pts)

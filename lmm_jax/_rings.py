@@ -276,20 +276,27 @@ def _normal_frames(normals: np.ndarray) -> np.ndarray:
     return np.stack([e1, np.cross(unit, e1)], axis=-1)
 
 
+def _triangle_normals(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """``(N, T, 3)`` cross products ``e1 x e2`` of the ring triangles in R^3, zero at padding;
+    summed over a ring they give its (area-weighted, twice) normal."""
+    p = points[tris]
+    return np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]) * mask[..., None]
+
+
 def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
     """``|sum_t B_t| / sum_t |B_t|`` over each ring's triangle bivectors ``B_t = e1 ^ e2``.
 
     1 for a ring that lies flat like a disk, small for a ring folded over itself (a PCA plane
     that missed the surface). Independent of the ring's orientation; any dimension.
     """
-    p = points[tris]
-    e1, e2 = p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]
-    e1, e2 = e1 * mask[..., None], e2 * mask[..., None]
     if points.shape[1] == 3:
-        b = np.cross(e1, e2)
+        b = _triangle_normals(points, tris, mask)
         return np.linalg.norm(b.sum(axis=1), axis=1) / np.maximum(
             np.linalg.norm(b, axis=2).sum(axis=1), 1e-300
         )
+    p = points[tris]
+    e1, e2 = p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]
+    e1, e2 = e1 * mask[..., None], e2 * mask[..., None]
     big = np.einsum("mti,mtj->mij", e1, e2)
     total = big - np.swapaxes(big, 1, 2)
     g11, g22 = np.einsum("mti,mti->mt", e1, e1), np.einsum("mti,mti->mt", e2, e2)
@@ -416,8 +423,7 @@ def _ray_votes(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.nda
     part still counts. Returns per ring +1 (the normal side is outside), -1 (inside) or 0 (no
     ray pair says, e.g. on an open surface).
     """
-    p = points[tris]
-    normal = (np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]) * mask[..., None]).sum(1)
+    normal = _triangle_normals(points, tris, mask).sum(axis=1)
     length = np.linalg.norm(normal, axis=1, keepdims=True)
     steep = (np.abs(normal) >= 0.5 * length) & (length > 0)
     # Each triangle once (a place covered by several rings is one crossing anyway); its
@@ -425,11 +431,13 @@ def _ray_votes(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.nda
     t = np.sort(tris[mask], axis=1)
     t = t[np.lexsort(t.T[::-1])]
     t = t[np.concatenate([[True], (t[1:] != t[:-1]).any(axis=1)])]
+    v = points[t]  # (E, 3, 3)
+    edge = float(np.median(np.linalg.norm(v[:, 1] - v[:, 0], axis=1)))
     votes = np.zeros(len(points), np.int64)
     for d in range(3):
         rays = np.flatnonzero(steep[:, d])
         if rays.size:
-            columns = _Columns.build(points, t, d)
+            columns = _Columns.build(points, t, v, edge, d)
             vote = np.concatenate(_in_blocks(columns.votes, rays.size, rays))
             votes[rays] += np.where(normal[rays, d] > 0, vote, -vote)
     return np.sign(votes)
@@ -457,8 +465,9 @@ class _Columns:
     flat: tuple  # ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2
 
     @classmethod
-    def build(cls, points: np.ndarray, tris: np.ndarray, d: int) -> _Columns:
-        v = points[tris]  # (E, 3, 3)
+    def build(cls, points, tris, v, edge: float, d: int) -> _Columns:
+        """Columns along axis ``d`` for the triangles ``tris`` (their corners ``v``,
+        ``(E, 3, 3)``), of the size of the median ring edge ``edge`` or coarser."""
         a, b = [c for c in range(3) if c != d]
         ou, ov = v[:, 0, a], v[:, 0, b]
         e1u, e1v, e2u, e2v = v[:, 1, a] - ou, v[:, 1, b] - ov, v[:, 2, a] - ou, v[:, 2, b] - ov
@@ -468,7 +477,7 @@ class _Columns:
         inv_det[crossable] = 1.0 / det[crossable]
         z = v[:, 0, d], v[:, 1, d] - v[:, 0, d], v[:, 2, d] - v[:, 0, d]
         # Columns of the size of a ring edge, coarser if long triangles would each meet many.
-        edge = cell = float(np.median(np.linalg.norm(v[:, 1] - v[:, 0], axis=1)))
+        cell = edge
         box = v[crossable][:, :, [a, b]]
         while True:
             lo = np.floor(box.min(axis=1) / cell).astype(np.int64)

@@ -240,20 +240,23 @@ def _in_blocks(fn, n_rows: int, *arrays) -> list:
 
 
 def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
-    """Local PCA (eq. 1): ``(N, n, 2)`` orthonormal tangent bases, largest eigenvalues first."""
+    """Local PCA (eq. 1): ``(N, n, 2)`` orthonormal bases of the tangent planes, spanned by the
+    eigenvectors of the two largest eigenvalues of each neighbourhood's covariance."""
     n_pts, dim = points.shape
     if dim == 2:  # a planar domain: its own tangent plane
         return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy()
 
-    def eigh(rows):
+    def eigen(rows):
         nb = points[rows]  # (M, kp+1, n), the point itself included
         centred = nb - nb.mean(axis=1, keepdims=True)
         cov = np.matmul(np.swapaxes(centred, 1, 2), centred)
-        return np.linalg.eigh(cov)  # ascending
+        if dim == 3:
+            return _eigen_3x3(cov)
+        evals, evecs = np.linalg.eigh(cov)  # ascending
+        return evals, evecs[:, :, [-1, -2]]
 
-    parts = _in_blocks(eigh, n_pts, knn)
+    parts = _in_blocks(eigen, n_pts, knn)
     evals = np.concatenate([p[0] for p in parts])
-    evecs = np.concatenate([p[1] for p in parts])
     ratio = evals[:, -2] / np.maximum(evals[:, -1], np.finfo(float).tiny)
     flat = ratio < 1e-10
     if flat.any():
@@ -263,7 +266,57 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
             "collinear, so no tangent plane exists there; sample those regions more densely, "
             "remove the points, or pass a larger k_pca"
         )
-    return evecs[:, :, [-1, -2]].copy()
+    return np.concatenate([p[1] for p in parts])
+
+
+def _eigen_3x3(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues ``(M, 3)`` (ascending) of symmetric 3x3 matrices and a tangent basis
+    ``(M, 3, 2)`` perpendicular to the eigenvector of the smallest, in closed form.
+
+    Several times faster than ``np.linalg.eigh`` on 100k small matrices. The eigenvalues come
+    from the trigonometric solution of the characteristic cubic (Smith 1961). Its smallest root
+    loses half the digits where the two larger ones are close (a round neighbourhood), so it is
+    refined from ``det = l1 l2 l3`` and ``c2 = l1 l2 + (l1 + l2) l3``. The normal is the
+    largest cross product of two rows of ``cov - l3 I``, accurate while ``l3`` is separated
+    from ``l2`` (it is, wherever a tangent plane exists).
+    """
+    a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
+    a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
+    trace = a00 + a11 + a22
+    q = trace / 3
+    b00, b11, b22 = a00 - q, a11 - q, a22 - q
+    off = a01 * a01 + a02 * a02 + a12 * a12
+    p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2 * off) / 6)
+    det_b = (
+        b00 * (b11 * b22 - a12 * a12)
+        - a01 * (a01 * b22 - a12 * a02)
+        + a02 * (a01 * a12 - b11 * a02)
+    )
+    phi = np.arccos(np.clip(det_b / np.maximum(2 * p**3, np.finfo(float).tiny), -1.0, 1.0)) / 3
+    largest = q + 2 * p * np.cos(phi)
+    small = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
+    det = (
+        a00 * (a11 * a22 - a12 * a12)
+        - a01 * (a01 * a22 - a12 * a02)
+        + a02 * (a01 * a12 - a11 * a02)
+    )
+    c2 = a00 * a11 + a00 * a22 + a11 * a22 - off
+    for _ in range(2):
+        denom = c2 - small * (trace - small)
+        small = np.where(denom > 0, det / np.where(denom > 0, denom, 1.0), small)
+    evals = np.stack([small, trace - largest - small, largest], axis=1)
+    d00, d11, d22 = a00 - small, a11 - small, a22 - small
+    pairs = (  # row0 x row1, row0 x row2, row1 x row2 of cov - small I
+        (a01 * a12 - a02 * d11, a02 * a01 - d00 * a12, d00 * d11 - a01 * a01),
+        (a01 * d22 - a02 * a12, a02 * a02 - d00 * d22, d00 * a12 - a01 * a02),
+        (d11 * d22 - a12 * a12, a12 * a02 - a01 * d22, a01 * a12 - d11 * a02),
+    )
+    size = [x * x + y * y + z * z for x, y, z in pairs]
+    best = np.argmax(np.stack(size), axis=0)
+    normal = np.stack([np.choose(best, [c[i] for c in pairs]) for i in range(3)], axis=1)
+    # An isotropic neighbourhood has no normal; any direction keeps the frame finite.
+    normal[np.choose(best, size) == 0] = (0.0, 0.0, 1.0)
+    return evals, _normal_frames(normal)
 
 
 def _normal_frames(normals: np.ndarray) -> np.ndarray:
@@ -281,6 +334,20 @@ def _triangle_normals(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) ->
     summed over a ring they give its (area-weighted, twice) normal."""
     p = points[tris]
     return np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]) * mask[..., None]
+
+
+def _ring_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+    """``(N, 3)`` sums over each ring of ``(p_j - p_i) x (p_k - p_i)`` (twice its area-weighted
+    normal) in R^3; padding ``(i, i, i)`` adds nothing. Per coordinate on contiguous rows,
+    2.5 times faster than summing :func:`_triangle_normals`."""
+    coords = np.ascontiguousarray(points.T)
+    centre = coords[:, :, None]
+    u = coords[:, np.ascontiguousarray(tris[:, :, 1])] - centre
+    v = coords[:, np.ascontiguousarray(tris[:, :, 2])] - centre
+    normal = np.empty((len(points), 3))
+    for d, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
+        normal[:, d] = np.einsum("nt,nt->n", u[a], v[b]) - np.einsum("nt,nt->n", u[b], v[a])
+    return normal
 
 
 def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -412,7 +479,9 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None)
     return sign < 0, conflict, labels, voted
 
 
-def _ray_votes(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
+def _ray_votes(
+    points: np.ndarray, tris: np.ndarray, mask: np.ndarray, normal: np.ndarray | None = None
+) -> np.ndarray:
     """Whether each ring, as listed, faces out of a closed surface in R^3, by ray parity.
 
     From each point, rays run both ways along the coordinate axes within 60 degrees of its
@@ -423,7 +492,8 @@ def _ray_votes(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.nda
     part still counts. Returns per ring +1 (the normal side is outside), -1 (inside) or 0 (no
     ray pair says, e.g. on an open surface).
     """
-    normal = _triangle_normals(points, tris, mask).sum(axis=1)
+    if normal is None:
+        normal = _ring_normals(points, tris)
     length = np.linalg.norm(normal, axis=1, keepdims=True)
     steep = (np.abs(normal) >= 0.5 * length) & (length > 0)
     # Each triangle once (a place covered by several rings is one crossing anyway); its
@@ -540,23 +610,67 @@ class _Columns:
 # First rings
 
 
-def _cyclic_neighbours(alive: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """For each slot of a slot-major ``(K, M)`` mask, the previous and next alive slot in
-    cyclic order (a loop over the K slots, vectorised over the M rings)."""
-    width, m = alive.shape
-    prev = np.empty((width, m), np.int64)
-    nxt = np.empty((width, m), np.int64)
-    last = np.full(m, -1)
-    for j in range(width):
-        prev[j] = last
-        last = np.where(alive[j], j, last)
-    first = np.full(m, width)
-    for j in range(width - 1, -1, -1):
-        nxt[j] = first
-        first = np.where(alive[j], j, first)
-    prev = np.where(prev < 0, last, prev)
-    nxt = np.where(nxt >= width, first, nxt)
-    return prev, nxt
+def _graham(zx, zy, alive, pri, pri_centre):
+    """Convex hull of the images ``(zx, zy)`` and the origin, by a Graham scan per ring.
+
+    Slot-major ``(K, M)`` inputs in angular order about the origin; ``pri`` holds the tie
+    priority of each slot's point and ``pri_centre`` ``(M,)`` that of the centres. The scan
+    starts at the farthest image, always a hull vertex, and walks the slots once, looping over
+    the K slots and vectorised over the M rings: each new image pops the stack top while that
+    lies inside the triangle spanned by the origin, the vertex below it and the new image (the
+    removal test of the parallel drop it replaces, three times faster at 100k points). Returns
+    the hull's slots ``(K, M)`` in angular order from the farthest image, their count and
+    whether a cocircular tie was decided.
+    """
+    width, m = zx.shape
+    cols = np.arange(m)
+    x, y, p, alive_flat = zx.reshape(-1), zy.reshape(-1), pri.reshape(-1), alive.reshape(-1)
+    far = np.argmax(np.where(alive, zx * zx + zy * zy, -1.0), axis=0)
+    hull = np.zeros((width, m), np.int64)  # flat indices slot * m + ring while scanning
+    flat_hull = hull.reshape(-1)
+    hull[0] = far * m + cols
+    top = np.zeros(m, np.int64)
+    tie = np.zeros(m, bool)
+
+    def pop(rows, c, floor):
+        # Pop the stack tops of ``rows`` while they lie inside the triangle (origin, the
+        # vertex below, the image c), keeping at least ``floor`` + 1 vertices.
+        while rows.size:
+            b = flat_hull[top[rows] * m + rows]
+            a = flat_hull[(top[rows] - 1) * m + rows]
+            xa, ya, xb, yb, xc, yc = x[a], y[a], x[b], y[b], x[c], y[c]
+            ux, uy, vx, vy = xb - xa, yb - ya, xc - xb, yc - yb
+            turn = ux * vy - uy * vx
+            is_tie = turn * turn <= _TIE_TOL**2 * (ux * ux + uy * uy) * (vx * vx + vy * vy)
+            # The angle from a to c (through b) is below pi - tol: positive sine, and not a
+            # sine within tol of zero on the far side.
+            sin_ac, cos_ac = xa * yc - ya * xc, xa * xc + ya * yc
+            narrow = (sin_ac > 0) & (
+                (cos_ac > 0)
+                | (sin_ac * sin_ac > _GAP_TOL**2 * (xa * xa + ya * ya) * (xc * xc + yc * yc))
+            )
+            # The global rule: keep b iff the highest index among centre, a, b, c is the
+            # centre or b.
+            keep_tie = np.maximum(p[b], pri_centre[rows]) > np.maximum(p[a], p[c])
+            tie[rows[narrow & is_tie]] = True
+            remove = narrow & np.where(is_tie, ~keep_tie, turn < 0)
+            rows, c = rows[remove], c[remove]
+            top[rows] -= 1
+            more = top[rows] > floor
+            rows, c = rows[more], c[more]
+
+    for step in range(1, width):
+        c = (far + step) % width * m + cols
+        ok = alive_flat[c]
+        rows = np.flatnonzero(ok & (top >= 1))
+        pop(rows, c[rows], 0)
+        rows = np.flatnonzero(ok)
+        top[rows] += 1
+        flat_hull[top[rows] * m + rows] = c[rows]
+    rows = np.flatnonzero(top >= 2)  # close the loop back to the farthest image
+    pop(rows, hull[0, rows], 1)
+    count = np.where(alive.any(axis=0), top + 1, 0)
+    return hull // m, count, tie
 
 
 def _local_rings(points, frames, centres, nbr, r_out, priority):
@@ -606,42 +720,10 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
             best[j] = np.where(new_ray[j + 1], best[j], best[j + 1])
         alive &= dist <= best
 
-    tie = np.zeros(m_rows, bool)
-    active = cols
+    hull, count, tie = _graham(zx, zy, alive, priority.take(nbr), priority[centres])
+    # Rotate open rings so that the open gap falls between the last and the first vertex.
     slot = np.arange(width)[:, None]
-    while active.size:
-        a = alive[:, active]
-        prev, nxt = _cyclic_neighbours(a)
-        n_act = active.size
-        ip, ic = prev * n_act + np.arange(n_act), nxt * n_act + np.arange(n_act)
-        x, y, g = zx[:, active], zy[:, active], nbr[:, active]
-        xa, ya, xc, yc = x.take(ip), y.take(ip), x.take(ic), y.take(ic)
-        ux, uy, vx, vy = x - xa, y - ya, xc - x, yc - y
-        turn = ux * vy - uy * vx
-        is_tie = turn * turn <= _TIE_TOL**2 * (ux * ux + uy * uy) * (vx * vx + vy * vy)
-        # The angle from a to c (through b) is below pi - tol: positive sine, and not a sine
-        # within tol of zero on the far side.
-        sin_ac, cos_ac = xa * yc - ya * xc, xa * xc + ya * yc
-        narrow = (sin_ac > 0) & (
-            (cos_ac > 0)
-            | (sin_ac * sin_ac > _GAP_TOL**2 * (xa * xa + ya * ya) * (xc * xc + yc * yc))
-        )
-        candidate = a & (prev != slot) & (nxt != slot) & (prev != nxt) & narrow
-        # The global rule: keep b iff the highest index among centre, a, b, c is the centre or b.
-        pri = priority.take(g)
-        keep_tie = np.maximum(pri, priority[centres[active]]) > np.maximum(
-            pri.take(ip), pri.take(ic)
-        )
-        remove = candidate & np.where(is_tie, ~keep_tie, turn < 0)
-        tie[active] |= (candidate & is_tie).any(axis=0)
-        changed = remove.any(axis=0)
-        alive[:, active] = a & ~remove
-        active = active[changed]
-
-    count = alive.sum(axis=0)
-    # Compact each ring to the front, keeping angular order, and rotate open rings so that the
-    # open gap falls between the last and the first vertex.
-    pos = np.argsort(~alive, axis=0, kind="stable") * m_rows + cols
+    pos = hull * m_rows + cols
     verts, theta, zx, zy = nbr.take(pos), theta.take(pos), zx.take(pos), zy.take(pos)
     valid = slot < count
     nxt = np.where(slot + 1 < count, slot + 1, 0) * m_rows + cols
@@ -690,7 +772,9 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
     kk = k0
     nb = drop_facing(todo, idx[todo, 1 : k0 + 1])
     r_out = dist[todo, k0 + 1] if k0 + 1 < dist.shape[1] else np.full(m_rows, np.inf)
+    bound = np.empty(m_rows)  # per row: every point closer than this has been a candidate
     while True:
+        bound[rows] = r_out
         parts = _in_blocks(
             lambda c, b, r: _local_rings(pts, frames, c, b, r, priority),
             rows.size,
@@ -728,12 +812,18 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
         # Grow K where the ring is not certain. Adding points never brings back a neighbour the
         # hull step dropped, and a point beyond the ring's reach cannot change it, so the next
         # round needs only the current ring and the new neighbours within reach.
-        k_prev, kk, rows = kk, min(2 * kk, k_max), redo
+        kk, rows = min(2 * kk, k_max), redo
         q = min(kk + 2, pts.shape[0])
         d2, i2 = tree.query(pts[todo[rows]], k=q, workers=-1)
-        near = d2[:, k_prev + 1 : kk + 1] < reach[rows, None]
-        new = drop_facing(todo[rows], np.where(near, i2[:, k_prev + 1 : kk + 1], -1))
-        nb = np.concatenate([verts[rows, : max(int(count[rows].max()), 1)], new], axis=1)
+        ring_now = verts[rows, : max(int(count[rows].max()), 1)]
+        # New candidates by distance, not by rank: another query may rank points at equal
+        # distances (symmetric meshes, grids) differently, which would skip or repeat them.
+        cand, d_cand = i2[:, 1 : kk + 1], d2[:, 1 : kk + 1]
+        near = (d_cand >= bound[rows, None]) & (d_cand < reach[rows, None])
+        tied = np.flatnonzero((d_cand == bound[rows, None]).any(axis=1))  # may be in the ring
+        near[tied] &= ~(cand[tied, :, None] == ring_now[tied, None, :]).any(axis=2)
+        new = drop_facing(todo[rows], np.where(near, cand, -1))
+        nb = np.sort(np.concatenate([ring_now, new], axis=1), axis=1)[:, ::-1]  # -1 last
         nb = nb[:, (nb >= 0).any(axis=0)]
         r_out = d2[:, kk + 1] if kk + 1 < q else np.full(rows.size, np.inf)
 
@@ -756,9 +846,9 @@ def _replace_rows(ring: list, rows: np.ndarray, out, keep: np.ndarray) -> np.nda
 # Assembly
 
 
-def _triangles_from_rings(verts, count, is_open):
-    """Ring vertex lists ``(N, R)`` to triangles ``(N, T, 3)``, their mask and, for each
-    triangle, the positions of its ``j`` and ``k`` in the vertex list ``(N, T, 2)``."""
+def _triangles_from_rings(verts, count, is_open, dtype=np.int64):
+    """Ring vertex lists ``(N, R)`` to triangles ``(N, T, 3)`` of ``dtype``, their mask and,
+    for each triangle, the positions of its ``j`` and ``k`` in the vertex list ``(N, T, 2)``."""
     n_pts, width = verts.shape
     ar = np.arange(width)
     n_tri = np.where(is_open, np.maximum(count - 1, 0), count)
@@ -766,10 +856,13 @@ def _triangles_from_rings(verts, count, is_open):
     mask = ar[None, :t] < n_tri[:, None]
     nxt = np.where(ar[:t] + 1 < count[:, None], ar[:t] + 1, 0)
     centre = np.arange(n_pts)[:, None]
-    j = np.where(mask, verts[:, :t], centre)
-    k = np.where(mask, np.take_along_axis(verts, nxt, axis=1), centre)
-    tris = np.stack([np.broadcast_to(centre, j.shape), j, k], axis=-1)
-    return tris, mask, np.stack([np.broadcast_to(ar[:t], nxt.shape), nxt], axis=-1)
+    tris = np.empty((n_pts, t, 3), dtype)
+    tris[:, :, 0] = centre
+    tris[:, :, 1] = np.where(mask, verts[:, :t], centre)
+    tris[:, :, 2] = np.where(mask, np.take_along_axis(verts, nxt, axis=1), centre)
+    positions = np.empty((n_pts, t, 2), np.int64)
+    positions[:, :, 0], positions[:, :, 1] = ar[:t], nxt
+    return tris, mask, positions
 
 
 def _reverse(verts, count, flip):
@@ -779,27 +872,21 @@ def _reverse(verts, count, flip):
     return np.take_along_axis(verts, order, axis=1)
 
 
-def _outward(points, tris, mask, flip, labels):
-    """Which components in R^3 enclose negative volume once the rings ``flip`` are reversed.
+def _outward(points, normal, flip, labels):
+    """Which components (in R^3) enclose negative volume once the rings ``flip`` are reversed.
 
     Reversing those gives the outward orientation of a closed component. A component with a
     boundary encloses nothing, but the same rule (positive signed volume about its centroid)
     still fixes its orientation deterministically, e.g. for a closed surface with a few open
-    rings.
+    rings. A ring triangle ``(i, j, k)`` encloses ``(p_i - c) . (p_j - p_i) x (p_k - p_i)``
+    about ``c``, so a ring encloses ``(p_i - c) . normal_i`` with its ring normal ``normal``
+    ``(N, 3)`` (see :func:`_triangle_normals`), which does not depend on ``c`` or ``flip``.
     """
     n_comp = labels.max() + 1
-    if points.shape[1] != 3:
-        return np.zeros(n_comp, bool)
     centre = np.stack([np.bincount(labels, weights=points[:, d]) for d in range(3)], 1)
     centre /= np.bincount(labels)[:, None]
-    owner = tris[:, :, 0][mask]
-    a, b, c = (points[tris[:, :, s][mask]] - centre[labels[owner]] for s in range(3))
-    det = (
-        a[:, 0] * (b[:, 1] * c[:, 2] - b[:, 2] * c[:, 1])
-        + a[:, 1] * (b[:, 2] * c[:, 0] - b[:, 0] * c[:, 2])
-        + a[:, 2] * (b[:, 0] * c[:, 1] - b[:, 1] * c[:, 0])
-    )
-    vol = np.bincount(labels[owner], weights=np.where(flip[owner], -det, det), minlength=n_comp)
+    det = np.einsum("nd,nd->n", points - centre[labels], normal)
+    vol = np.bincount(labels, weights=np.where(flip, -det, det), minlength=n_comp)
     return vol < 0
 
 
@@ -808,12 +895,13 @@ def _sorted_unique(keys: np.ndarray) -> np.ndarray:
     return keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
 
 
-def _pattern(verts, in_tri, positions, mask):
-    """The union neighbour pattern, twins, ring membership and triangle slots.
+def _pattern(verts, in_tri):
+    """The union neighbour pattern, twins, ring membership and the slot of each ring vertex.
 
     ``verts`` ``(N, R)`` are the ring vertex lists and ``in_tri`` marks the entries that are in
-    a ring triangle; ``positions`` ``(N, T, 2)`` are the list places of each triangle's ``j``
-    and ``k``, so the slots of the ring vertices, found once, give the triangle slots.
+    a ring triangle. Only the sets of ring vertices matter, not their order, so this runs
+    while the rings are being oriented; the vertex slots, reversed with the lists, then give
+    the triangle slots.
     """
     n_pts = verts.shape[0]
     rows = np.arange(n_pts, dtype=np.int64)[:, None]
@@ -839,8 +927,7 @@ def _pattern(verts, in_tri, positions, mask):
     in_ring[row[r], slot[r]] = True
     vert_slot = np.zeros(verts.shape, np.int64)
     vert_slot[in_tri] = slot[np.searchsorted(keys, (rows * n_pts + verts)[in_tri])]
-    slots = np.take_along_axis(vert_slot, positions.reshape(n_pts, -1), axis=1)
-    return neighbors, nmask, twin, in_ring, slots.reshape(positions.shape) * mask[..., None]
+    return neighbors, nmask, twin, in_ring, vert_slot
 
 
 def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.ndarray:
@@ -980,16 +1067,26 @@ def build_rings(
     verts = verts[:, : max(int(count.max()), 1)]
     # The mask and the list positions depend on the counts only, so they hold after reversal.
     tris, mask, positions = _triangles_from_rings(verts, count, is_open)
-    flip, conflict, labels, voted = _orient_rings(
-        pts,
-        tris,
-        mask,
-        frames_oriented=normals is not None,
-        votes=(lambda: _ray_votes(pts, tris, mask)) if dim == 3 else None,
-    )
-    verts = _reverse(verts, count, flip ^ _outward(pts, tris, mask, flip, labels)[labels])
     in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
-    neighbors, nmask, twin, in_ring, slots = _pattern(verts, in_tri, positions, mask)
+    # NumPy's sorts and gathers release the GIL: the pattern (which depends on the sets of
+    # ring vertices only) and the ring normals are computed on another core meanwhile.
+    with ThreadPoolExecutor(1) as pool:
+        pattern = pool.submit(_pattern, verts, in_tri)
+        if dim == 3:
+            normal = pool.submit(_ring_normals, pts, tris)
+        flip, conflict, labels, voted = _orient_rings(
+            pts,
+            tris,
+            mask,
+            frames_oriented=normals is not None,
+            votes=(lambda: _ray_votes(pts, tris, mask, normal.result())) if dim == 3 else None,
+        )
+        if dim == 3:
+            flip ^= _outward(pts, normal.result(), flip, labels)[labels]
+        neighbors, nmask, twin, in_ring, vert_slot = pattern.result()
+    verts = _reverse(verts, count, flip)
+    slots = np.take_along_axis(_reverse(vert_slot, count, flip), positions.reshape(n_pts, -1), 1)
+    slots = slots.reshape(positions.shape) * mask[..., None]
     owner = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
     ring_graph = sp.coo_matrix((np.ones(owner.size), (owner, neighbors[nmask])), (n_pts, n_pts))
     n_components = csgraph.connected_components(ring_graph, directed=False)[0]
@@ -1008,11 +1105,11 @@ def build_rings(
     twin_row, twin_slot = np.divmod(twin[inv], twin.shape[1])
     # Triangles from the (smaller) vertex lists in the caller's order: the same as mapping them.
     caller_verts = np.where(verts >= 0, order[verts], -1)[inv]
-    tris = _triangles_from_rings(caller_verts, count[inv], is_open[inv])[0]
+    tris = _triangles_from_rings(caller_verts, count[inv], is_open[inv], np.int32)[0]
     # Cast on the host and device_put: jnp.asarray would compile a conversion kernel per array.
     as32 = lambda a: jax.device_put(a.astype(np.int32))  # noqa: E731
     return Rings(
-        triangles=as32(tris),
+        triangles=jax.device_put(tris),
         triangle_mask=jax.device_put(mask[inv]),
         triangle_slots=as32(slots[inv]),
         neighbors=as32(order[neighbors[inv]]),

@@ -110,6 +110,34 @@ def test_adaptive_k_grows_only_where_needed():
     assert np.all(np.asarray(fixed.k) == 20)
 
 
+@pytest.mark.parametrize("name", ["spot", "sphere", "grid"])
+def test_adaptive_rings_equal_those_from_all_neighbours_at_once(name):
+    # A certified ring cannot change with more neighbours, so the adaptive rounds must give
+    # the rings of one round over 60 neighbours. On spot (a mesh's vertices, mirror
+    # symmetric) several neighbours are equidistant at the K = 12 cut, and a second k-d query
+    # ranks them differently: picked by rank, one was repeated and one skipped (point 1811).
+    points = {
+        "spot": lmm.spot,
+        "sphere": lambda: lmm.random_sphere(3000, seed=2),
+        "grid": lambda: lmm.planar_grid(30),
+    }[name]()
+    adaptive = lmm.build_rings(points)
+    at_once = lmm.build_rings(points, k=60, k_pca=12)
+
+    def ring_sets(rings):
+        tris, mask = _ring_lists(rings)
+        return [{frozenset(t) for t in row[m]} for row, m in zip(tris, mask, strict=True)]
+
+    certified = (np.asarray(adaptive.repairs) & lmm.REPAIR_UNCERTIFIED) == 0
+    assert certified.mean() > 0.99
+    mismatched = [
+        i
+        for i, (a, b) in enumerate(zip(ring_sets(adaptive), ring_sets(at_once), strict=True))
+        if certified[i] and a != b
+    ]
+    assert mismatched == []
+
+
 def test_two_components_each_outward():
     a = lmm.icosphere(6)
     points = np.concatenate([a, 0.5 * a + np.array([5.0, 0, 0])])

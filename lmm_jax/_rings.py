@@ -246,13 +246,15 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     if dim == 2:  # a planar domain: its own tangent plane
         return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy()
 
+    coords = np.ascontiguousarray(points.T)
+
     def eigen(rows):
-        nb = points[rows]  # (M, kp+1, n), the point itself included
-        centred = nb - nb.mean(axis=1, keepdims=True)
-        cov = np.matmul(np.swapaxes(centred, 1, 2), centred)
-        if dim == 3:
-            return _eigen_3x3(cov)
-        evals, evecs = np.linalg.eigh(cov)  # ascending
+        nb = coords[:, rows]  # (n, M, kp+1), the point itself included
+        centred = nb - nb.mean(axis=2, keepdims=True)
+        if dim == 3:  # the six entries, each over contiguous rows
+            pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+            return _eigen_3x3(*(np.einsum("mk,mk->m", centred[a], centred[b]) for a, b in pairs))
+        evals, evecs = np.linalg.eigh(np.einsum("amk,bmk->mab", centred, centred))  # ascending
         return evals, evecs[:, :, [-1, -2]]
 
     parts = _in_blocks(eigen, n_pts, knn)
@@ -269,9 +271,10 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     return np.concatenate([p[1] for p in parts])
 
 
-def _eigen_3x3(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Eigenvalues ``(M, 3)`` (ascending) of symmetric 3x3 matrices and a tangent basis
-    ``(M, 3, 2)`` perpendicular to the eigenvector of the smallest, in closed form.
+def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
+    """Eigenvalues ``(M, 3)`` (ascending) of symmetric 3x3 matrices, given by their entries
+    ``(M,)``, and a tangent basis ``(M, 3, 2)`` perpendicular to the eigenvector of the
+    smallest, in closed form.
 
     Several times faster than ``np.linalg.eigh`` on 100k small matrices. The eigenvalues come
     from the trigonometric solution of the characteristic cubic (Smith 1961). Its smallest root
@@ -280,8 +283,6 @@ def _eigen_3x3(cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     largest cross product of two rows of ``cov - l3 I``, accurate while ``l3`` is separated
     from ``l2`` (it is, wherever a tangent plane exists).
     """
-    a00, a11, a22 = cov[:, 0, 0], cov[:, 1, 1], cov[:, 2, 2]
-    a01, a02, a12 = cov[:, 0, 1], cov[:, 0, 2], cov[:, 1, 2]
     trace = a00 + a11 + a22
     q = trace / 3
     b00, b11, b22 = a00 - q, a11 - q, a22 - q
@@ -1068,21 +1069,20 @@ def build_rings(
     # The mask and the list positions depend on the counts only, so they hold after reversal.
     tris, mask, positions = _triangles_from_rings(verts, count, is_open)
     in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
-    # NumPy's sorts and gathers release the GIL: the pattern (which depends on the sets of
-    # ring vertices only) and the ring normals are computed on another core meanwhile.
+    # NumPy's sorts and gathers release the GIL: the pattern, which depends on the sets of
+    # ring vertices only, is built on another core meanwhile.
     with ThreadPoolExecutor(1) as pool:
         pattern = pool.submit(_pattern, verts, in_tri)
-        if dim == 3:
-            normal = pool.submit(_ring_normals, pts, tris)
+        normal = _ring_normals(pts, tris) if dim == 3 else None
         flip, conflict, labels, voted = _orient_rings(
             pts,
             tris,
             mask,
             frames_oriented=normals is not None,
-            votes=(lambda: _ray_votes(pts, tris, mask, normal.result())) if dim == 3 else None,
+            votes=(lambda: _ray_votes(pts, tris, mask, normal)) if dim == 3 else None,
         )
         if dim == 3:
-            flip ^= _outward(pts, normal.result(), flip, labels)[labels]
+            flip ^= _outward(pts, normal, flip, labels)[labels]
         neighbors, nmask, twin, in_ring, vert_slot = pattern.result()
     verts = _reverse(verts, count, flip)
     slots = np.take_along_axis(_reverse(vert_slot, count, flip), positions.reshape(n_pts, -1), 1)

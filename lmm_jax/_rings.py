@@ -77,6 +77,7 @@ _TIE_TOL = 1e-9  # relative tolerance of the incircle test that counts as a tie
 # slivers with a near-zero angle at the centre, e.g. along the tilted boundary row of a cylinder
 # grid, whose points invert onto a line and would otherwise all tie.
 _RAY_TOL = 1e-2
+_COS_RAY = np.cos(_RAY_TOL)
 # An angular gap within this of pi is open. Not just rounding: on a curved surface the PCA
 # plane of a boundary point tilts towards the interior, which turns the straight angle between
 # its two boundary neighbours into a sliver of nearly pi (a cylinder grid gained 7% area).
@@ -674,15 +675,16 @@ def _graham(zx, zy, alive, pri, pri_centre):
     return hull // m, count, tie
 
 
-def _local_rings(points, frames, centres, nbr, r_out, priority):
+def _local_rings(points, frames, centres, nbr, priority):
     """First rings of ``centres`` from their candidate neighbours ``nbr`` ``(M, K)``.
 
     Candidates ``-1`` are padding. Returns ring vertices ``(M, K)`` (counter-clockwise, the
-    open gap last, padded with -1), their count, per-row flags (open, tie, certified, dropped
-    on-normal neighbour) and the reach: the largest circumdiameter of the ring's triangles
+    open gap last, padded with -1), their count, per-row flags (open, tie, dropped on-normal
+    neighbour) and the reach: the largest circumdiameter of the ring's triangles
     (infinite for an open ring), beyond which no further point can change the ring.
     Internally slot-major ``(K, M)``, so that every step is contiguous over the rings.
     """
+    nbr = nbr[:, (nbr >= 0).any(axis=0)]  # trailing padding columns off
     m_rows, width = nbr.shape
     cols = np.arange(m_rows)
     nbr = np.ascontiguousarray(nbr.T)
@@ -697,9 +699,11 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
     on_normal = (r2 <= 1e-16 * d2) & ~padding
     theta = np.arctan2(y1, y0)
     theta[theta == -np.pi] = np.pi
+    theta[on_normal | padding] = np.inf  # sorted last
     order = np.argsort(theta, axis=0) * m_rows + cols
     theta, nbr = theta.take(order), nbr.take(order)
     alive = ~(on_normal | padding).take(order)
+    n_alive = alive.sum(axis=0)
     # Inversion about the centre in R^n, x -> x / |x|^2, then projection onto the tangent plane
     # (eq. 2). Spheres through the centre become hyperplanes, so a circle through the centre
     # and three neighbours (a cocircular cell of a grid on a cylinder, a torus, a plane) becomes
@@ -709,21 +713,24 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
     inv = (1.0 / np.where(padding, 1.0, d2)).take(order)
     zx, zy = y0.take(order) * inv, y1.take(order) * inv
     # On one ray from the centre only the outermost image can be a hull vertex: the others lie
-    # on the segment between it and the origin.
-    new_ray = np.ones((width, m_rows), bool)
-    new_ray[1:] = np.diff(theta, axis=0) > _RAY_TOL
-    if not new_ray.all():
-        dist = np.where(alive, d2.take(order), np.inf)
-        best = dist.copy()
-        for j in range(1, width):
-            best[j] = np.where(new_ray[j], best[j], np.minimum(best[j], best[j - 1]))
-        for j in range(width - 2, -1, -1):
-            best[j] = np.where(new_ray[j + 1], best[j], best[j + 1])
-        alive &= dist <= best
+    # on the segment between it and the origin. A neighbour within _RAY_TOL of the direction
+    # of a nearer one is left out, pair by pair: a farther point never removes a nearer one,
+    # so points beyond the certified reach cannot change a ring this way either.
+    dist = d2.take(order)
+    theta[~alive] = 0.0  # beyond n_alive, never compared
+    slot = np.arange(width)[:, None]
+    for step in range(1, int(n_alive.max(initial=0))):
+        other = (slot + step) % np.maximum(n_alive, 1) * m_rows + cols  # cyclic over the alive
+        close = (slot < n_alive) & (step < n_alive)
+        close &= np.mod(theta.take(other) - theta, 2 * np.pi) < _RAY_TOL
+        if not close.any():
+            break
+        far = dist.take(other)
+        alive &= ~(close & (dist > far))
+        alive.reshape(-1)[other[close & (far > dist)]] = False
 
     hull, count, tie = _graham(zx, zy, alive, priority.take(nbr), priority[centres])
     # Rotate open rings so that the open gap falls between the last and the first vertex.
-    slot = np.arange(width)[:, None]
     pos = hull * m_rows + cols
     verts, theta, zx, zy = nbr.take(pos), theta.take(pos), zx.take(pos), zy.take(pos)
     valid = slot < count
@@ -745,7 +752,65 @@ def _local_rings(points, frames, centres, nbr, r_out, priority):
     edge = np.sqrt((cx - ax) ** 2 + (cy - ay) ** 2)
     inv_dist = np.where(tri_valid, edge / np.maximum(np.abs(ax * cy - ay * cx), 1e-300), 0.0)
     reach = np.where(is_open, np.inf, inv_dist.max(axis=0))
-    return verts.T, count, is_open, tie, reach <= r_out, on_normal.any(axis=0), reach
+    return verts.T, count, is_open, tie, on_normal.any(axis=0), reach
+
+
+def _can_change(points, frames, centres, verts, count, cand, old):
+    """Which candidates ``cand`` ``(M, Q)`` can change the closed rings ``verts`` ``(M, R)``
+    (``count`` vertices, counter-clockwise) of ``centres``, and which of the earlier
+    candidates ``old`` ``(M, O)`` must then be offered again; -1 marks no candidate.
+
+    Adding points to a hull only removes vertices from it, and a point whose image lies
+    inside the hull of the ring's images stays out of every larger hull, so only images
+    beyond the ring edge of their angular sector can change the ring. Those within the tie
+    tolerance of that edge, on the ray of one of its ends, or onto the normal are kept too.
+    The ray rule of the ring kernel compares any two candidates, so every other candidate
+    within ``_RAY_TOL`` of the direction of one that can change the ring is offered as well:
+    the kernel then decides as it would have with all candidates at once.
+    """
+    centre, frame = points[centres], frames[centres]
+
+    def images(idx, sel=slice(None)):  # images, unit directions, whether onto the normal
+        diff = points[np.maximum(idx, 0)] - centre[sel, None]
+        y0 = np.einsum("mkd,md->mk", diff, frame[sel, :, 0])
+        y1 = np.einsum("mkd,md->mk", diff, frame[sel, :, 1])
+        d2 = np.einsum("mkd,mkd->mk", diff, diff)
+        r = np.sqrt(y0 * y0 + y1 * y1)
+        inv, unit = 1.0 / np.where(idx >= 0, d2, 1.0), 1.0 / np.where(r > 0, r, 1.0)
+        return y0 * inv, y1 * inv, y0 * unit, y1 * unit, r * r <= 1e-16 * d2
+
+    ax, ay, ca, sa, _ = images(verts)
+    qx, qy, cq, sq, on_normal = images(cand)
+    ta, tq = np.arctan2(sa, ca), np.arctan2(sq, cq)
+    rows = np.arange(len(centres))[:, None]
+    # Angles from the ring's first vertex; the sector of q starts at the last vertex before it.
+    turn_a = np.mod(ta - ta[:, :1], 2 * np.pi)
+    turn_a[np.arange(verts.shape[1]) >= count[:, None]] = np.inf
+    turn_q = np.mod(tq - ta[:, :1], 2 * np.pi)
+    first = (turn_a[:, :, None] <= turn_q[:, None, :]).sum(axis=1) - 1  # (M, Q)
+    second = np.where(first + 1 < count[:, None], first + 1, 0)
+    xa, ya, xb, yb = ax[rows, first], ay[rows, first], ax[rows, second], ay[rows, second]
+    ex, ey, ux, uy = xb - xa, yb - ya, qx - xa, qy - ya
+    turn = ex * uy - ey * ux
+    clear = (turn > 0) & (turn * turn > _TIE_TOL**2 * (ex * ex + ey * ey) * (ux * ux + uy * uy))
+    end = np.where(second == 0, 2 * np.pi, turn_a[rows, second])
+    on_ray = (turn_q - turn_a[rows, first] <= _RAY_TOL) | (end - turn_q <= _RAY_TOL)
+    can = (cand >= 0) & (~clear | on_ray | on_normal)
+    keep_new, keep_old = can.copy(), np.zeros(old.shape, bool)
+    some = np.flatnonzero(can.any(axis=1))
+    if some.size:  # within _RAY_TOL of the direction of a candidate that can change the ring
+        c, s, k = cq[some, None, :], sq[some, None, :], can[some, None, :]
+        close = lambda co, so: ((co[:, :, None] * c + so[:, :, None] * s >= _COS_RAY) & k).any(2)  # noqa: E731
+        keep_new[some] |= (cand[some] >= 0) & close(cq[some], sq[some])
+        _, _, co, so, _ = images(old[some], some)
+        keep_old[some] = (old[some] >= 0) & close(co, so)
+    return keep_new, keep_old
+
+
+def _compact(a: np.ndarray) -> np.ndarray:
+    """Rows of indices with their -1 padding moved last and the columns of padding only cut."""
+    a = np.sort(a, axis=1)[:, ::-1]
+    return a[:, : max(int((a >= 0).sum(axis=1).max()), 1)]
 
 
 def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, verbose, facing=None):
@@ -774,33 +839,29 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
     nb = drop_facing(todo, idx[todo, 1 : k0 + 1])
     r_out = dist[todo, k0 + 1] if k0 + 1 < dist.shape[1] else np.full(m_rows, np.inf)
     bound = np.empty(m_rows)  # per row: every point closer than this has been a candidate
+    compute = rows  # the rows whose candidates can change their rings
     while True:
         bound[rows] = r_out
-        parts = _in_blocks(
-            lambda c, b, r: _local_rings(pts, frames, c, b, r, priority),
-            rows.size,
-            todo[rows],
-            nb,
-            r_out,
-        )
-        width = max(p[0].shape[1] for p in parts)
-        out = [
-            np.concatenate(
-                [
-                    np.pad(p[0], ((0, 0), (0, width - p[0].shape[1])), constant_values=-1)
-                    for p in parts
-                ]
+        if compute.size:
+            parts = _in_blocks(
+                lambda c, b: _local_rings(pts, frames, c, b, priority),
+                compute.size,
+                todo[compute],
+                nb,
             )
-        ]
-        out += [np.concatenate([p[i] for p in parts]) for i in range(1, 7)]
-        width = out[0].shape[1]
-        if width > verts.shape[1]:
-            verts = np.pad(verts, ((0, 0), (0, width - verts.shape[1])), constant_values=-1)
-        verts[rows] = -1
-        verts[rows, :width] = out[0]
-        count[rows], is_open[rows], certified[rows], reach[rows] = out[1], out[2], out[4], out[6]
-        tie[rows] |= out[3]
-        on_normal[rows] |= out[5]
+            width = max(p[0].shape[1] for p in parts)
+            if width > verts.shape[1]:
+                verts = np.pad(verts, ((0, 0), (0, width - verts.shape[1])), constant_values=-1)
+            verts[compute] = -1
+            start = 0
+            for p in parts:
+                block = compute[start : start + len(p[0])]
+                verts[block, : p[0].shape[1]] = p[0]
+                count[block], is_open[block], reach[block] = p[1], p[2], p[5]
+                tie[block] |= p[3]
+                on_normal[block] |= p[4]
+                start += len(p[0])
+        certified[rows] = reach[rows] <= r_out
         k_used[rows] = kk
         redo = rows[~certified[rows]]
         if verbose:
@@ -810,9 +871,10 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
             )
         if kk >= k_max or redo.size == 0:
             return verts, count, is_open, tie, certified, on_normal, k_used
-        # Grow K where the ring is not certain. Adding points never brings back a neighbour the
-        # hull step dropped, and a point beyond the ring's reach cannot change it, so the next
-        # round needs only the current ring and the new neighbours within reach.
+        # Grow K where the ring is not certain. A point beyond the ring's reach cannot change
+        # it, and neither can one whose image falls inside the hull, so the next round needs
+        # only the current ring and the new neighbours that can change it, and only where
+        # there are any (about half of the rings not certain at K = 12 on random points).
         kk, rows = min(2 * kk, k_max), redo
         q = min(kk + 2, pts.shape[0])
         d2, i2 = tree.query(pts[todo[rows]], k=q, workers=-1)
@@ -821,11 +883,39 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
         # distances (symmetric meshes, grids) differently, which would skip or repeat them.
         cand, d_cand = i2[:, 1 : kk + 1], d2[:, 1 : kk + 1]
         near = (d_cand >= bound[rows, None]) & (d_cand < reach[rows, None])
-        tied = np.flatnonzero((d_cand == bound[rows, None]).any(axis=1))  # may be in the ring
-        near[tied] &= ~(cand[tied, :, None] == ring_now[tied, None, :]).any(axis=2)
-        new = drop_facing(todo[rows], np.where(near, cand, -1))
-        nb = np.sort(np.concatenate([ring_now, new], axis=1), axis=1)[:, ::-1]  # -1 last
-        nb = nb[:, (nb >= 0).any(axis=0)]
+        tie_row, tie_col = np.nonzero(d_cand == bound[rows, None])  # may be in the ring
+        member = (cand[tie_row, tie_col, None] == ring_now[tie_row]).any(axis=1)
+        near[tie_row[member], tie_col[member]] = False
+
+        new = _compact(drop_facing(todo[rows], np.where(near, cand, -1)))
+        closed = np.flatnonzero(~is_open[rows])
+        if closed.size:
+            old = _compact(drop_facing(todo[rows], np.where(d_cand < bound[rows, None], cand, -1)))
+            keep = _in_blocks(
+                lambda c, v, n, k, o: _can_change(pts, frames, c, v, n, k, o),
+                closed.size,
+                todo[rows[closed]],
+                ring_now[closed],
+                count[rows[closed]],
+                new[closed],
+                old[closed],
+            )
+            new[closed] = np.where(np.concatenate([k[0] for k in keep]), new[closed], -1)
+            again = np.where(np.concatenate([k[1] for k in keep]), old[closed], -1)
+            # Earlier candidates offered again (rare): those not in the ring now.
+            again_rows = np.flatnonzero((again >= 0).any(axis=1))
+            in_ring = (again[again_rows, :, None] == ring_now[closed[again_rows], None, :]).any(2)
+            again[again_rows] = np.where(in_ring, -1, again[again_rows])
+            extra = np.full((rows.size, again.shape[1]), -1)
+            extra[closed] = again
+            new = _compact(np.concatenate([new, extra], axis=1))
+        # The rings to recompute, by their number of candidates: each block of the ring
+        # kernel is then only as wide as its own rows need.
+        nb = _compact(np.concatenate([ring_now, new], axis=1))
+        n_cand = (nb >= 0).sum(axis=1)
+        changes = np.flatnonzero((new >= 0).any(axis=1))
+        changes = changes[np.argsort(n_cand[changes], kind="stable")]
+        compute, nb = rows[changes], nb[changes]
         r_out = d2[:, kk + 1] if kk + 1 < q else np.full(rows.size, np.inf)
 
 

@@ -12,12 +12,12 @@ hull of the inverted neighbours together with the origin. We invert in R^n, ``x 
 about the centre, and then project onto the PCA plane (eq. 2); for a flat neighbourhood this
 is the same, and on a curved one it makes the decision for four points on a common circle in
 R^n (a cell of a grid on a cylinder or torus) the same in all four rings. The hull is found for
-all points at once: sort each neighbourhood by angle and repeatedly drop, in parallel, every
-vertex that lies inside the triangle spanned by the origin and its two surviving angular
-neighbours (such a vertex is inside the hull, so dropping several at once is safe). Of
-neighbours within 0.01 rad of one direction only the nearest is kept, which also keeps slivers
-with a near-zero angle at the centre out of the rings. Consecutive surviving neighbours span the
-ring triangles; an angular gap within 0.01 rad of pi or more means the ring is open.
+all points at once: sort each neighbourhood by angle and run a Graham scan from the farthest
+image, a loop over the K angular slots vectorised over the rings, which pops a vertex that lies
+inside the triangle spanned by the origin and its neighbours on the stack. A neighbour within
+0.01 rad of the direction of a nearer one is left out, which also keeps slivers with a near-zero
+angle at the centre out of the rings. Consecutive surviving neighbours span the ring triangles;
+an angular gap within 0.01 rad of pi or more means the ring is open.
 
 Ties. Cocircular neighbours (regular grids) make the Delaunay choice ambiguous and, decided by
 rounding, make neighbouring rings disagree, which leaves holes and double cover. A tie within a
@@ -30,7 +30,10 @@ can change it: those are at least ``r_out`` away, so their images lie within ``1
 origin, and they cannot cut the hull if every hull edge is farther from the origin than that (in
 the plane: every circumdisk of a ring triangle lies inside the disk of radius ``r_out``). With
 ``k=None`` every point starts at 12 neighbours and only the points whose rings are open or not
-yet certain are redone with twice as many, up to ``k_max``. Points that stay open are the boundary.
+yet certain are redone with twice as many, up to ``k_max``; a closed ring is recomputed only if
+a new neighbour can change it (its image lies beyond the ring), with the earlier candidates along
+that neighbour's direction, so the result is the ring of all ``k_max`` neighbours at once. Points
+that stay open are the boundary.
 """
 
 from __future__ import annotations
@@ -277,7 +280,7 @@ def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
     ``(M,)``, and a tangent basis ``(M, 3, 2)`` perpendicular to the eigenvector of the
     smallest, in closed form.
 
-    Several times faster than ``np.linalg.eigh`` on 100k small matrices. The eigenvalues come
+    Three times faster than ``np.linalg.eigh`` on 100k small matrices. The eigenvalues come
     from the trigonometric solution of the characteristic cubic (Smith 1961). Its smallest root
     loses half the digits where the two larger ones are close (a round neighbourhood), so it is
     refined from ``det = l1 l2 l3`` and ``c2 = l1 l2 + (l1 + l2) l3``. The normal is the
@@ -619,8 +622,9 @@ def _graham(zx, zy, alive, pri, pri_centre):
     priority of each slot's point and ``pri_centre`` ``(M,)`` that of the centres. The scan
     starts at the farthest image, always a hull vertex, and walks the slots once, looping over
     the K slots and vectorised over the M rings: each new image pops the stack top while that
-    lies inside the triangle spanned by the origin, the vertex below it and the new image (the
-    removal test of the parallel drop it replaces, three times faster at 100k points). Returns
+    lies inside the triangle spanned by the origin, the vertex below it and the new image. (It
+    replaces rounds of parallel drops with the same test: the ring kernel takes a quarter less
+    time at 100k points.) Returns
     the hull's slots ``(K, M)`` in angular order from the farthest image, their count and
     whether a cocircular tie was decided.
     """
@@ -888,9 +892,11 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
         near[tie_row[member], tie_col[member]] = False
 
         new = _compact(drop_facing(todo[rows], np.where(near, cand, -1)))
+        # Earlier candidates are offered again along the directions of those that can change
+        # a closed ring, and all of them to an open ring (few; its hull has the centre on it).
+        again = _compact(drop_facing(todo[rows], np.where(d_cand < bound[rows, None], cand, -1)))
         closed = np.flatnonzero(~is_open[rows])
         if closed.size:
-            old = _compact(drop_facing(todo[rows], np.where(d_cand < bound[rows, None], cand, -1)))
             keep = _in_blocks(
                 lambda c, v, n, k, o: _can_change(pts, frames, c, v, n, k, o),
                 closed.size,
@@ -898,17 +904,14 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
                 ring_now[closed],
                 count[rows[closed]],
                 new[closed],
-                old[closed],
+                again[closed],
             )
             new[closed] = np.where(np.concatenate([k[0] for k in keep]), new[closed], -1)
-            again = np.where(np.concatenate([k[1] for k in keep]), old[closed], -1)
-            # Earlier candidates offered again (rare): those not in the ring now.
-            again_rows = np.flatnonzero((again >= 0).any(axis=1))
-            in_ring = (again[again_rows, :, None] == ring_now[closed[again_rows], None, :]).any(2)
-            again[again_rows] = np.where(in_ring, -1, again[again_rows])
-            extra = np.full((rows.size, again.shape[1]), -1)
-            extra[closed] = again
-            new = _compact(np.concatenate([new, extra], axis=1))
+            again[closed] = np.where(np.concatenate([k[1] for k in keep]), again[closed], -1)
+        some = np.flatnonzero((again >= 0).any(axis=1))  # those not in the ring now
+        in_ring = (again[some, :, None] == ring_now[some, None, :]).any(axis=2)
+        again[some] = np.where(in_ring, -1, again[some])
+        new = _compact(np.concatenate([new, again], axis=1))
         # The rings to recompute, by their number of candidates: each block of the ring
         # kernel is then only as wide as its own rows need.
         nb = _compact(np.concatenate([ring_now, new], axis=1))

@@ -110,32 +110,36 @@ def test_adaptive_k_grows_only_where_needed():
     assert np.all(np.asarray(fixed.k) == 20)
 
 
-@pytest.mark.parametrize("name", ["spot", "sphere", "grid"])
+@pytest.mark.parametrize("name", ["spot", "noisy sheet", "pancake", "hemisphere"])
 def test_adaptive_rings_equal_those_from_all_neighbours_at_once(name):
-    # A certified ring cannot change with more neighbours, so the adaptive rounds must give
-    # the rings of one round over 60 neighbours. On spot (a mesh's vertices, mirror
-    # symmetric) several neighbours are equidistant at the K = 12 cut, and a second k-d query
-    # ranks them differently: picked by rank, one was repeated and one skipped (point 1811).
+    # A certified ring cannot change with more neighbours, and the rounds that grow K offer
+    # again every earlier candidate that could matter, so the adaptive rings (K up to 96) must
+    # be the rings of one round over the 96 nearest neighbours, certified or not. On spot (a
+    # mesh's vertices, mirror symmetric) neighbours are equidistant at the K = 12 cut, and a
+    # second query ranks them differently: picked by rank, one was repeated and one skipped.
+    # The noisy sheet and the pancake have many open and uncertified rings.
+    rng = np.random.default_rng(0)
     points = {
         "spot": lmm.spot,
-        "sphere": lambda: lmm.random_sphere(3000, seed=2),
-        "grid": lambda: lmm.planar_grid(30),
+        "noisy sheet": lambda: np.c_[rng.random((3000, 2)), 0.01 * rng.normal(size=3000)],
+        "pancake": lambda: lmm.random_ellipsoid(4000, axes=(1, 0.7, 0.05), seed=3),
+        "hemisphere": lambda: lmm.random_hemisphere(3000, seed=0),
     }[name]()
     adaptive = lmm.build_rings(points)
-    at_once = lmm.build_rings(points, k=60, k_pca=12)
+    at_once = lmm.build_rings(points, k=96, k_pca=12)
+    assert adaptive.stats()["k_max"] == 96 and adaptive.stats()["k_mean"] < 40
 
     def ring_sets(rings):
         tris, mask = _ring_lists(rings)
         return [{frozenset(t) for t in row[m]} for row, m in zip(tris, mask, strict=True)]
 
-    certified = (np.asarray(adaptive.repairs) & lmm.REPAIR_UNCERTIFIED) == 0
-    assert certified.mean() > 0.99
     mismatched = [
         i
         for i, (a, b) in enumerate(zip(ring_sets(adaptive), ring_sets(at_once), strict=True))
-        if certified[i] and a != b
+        if a != b
     ]
     assert mismatched == []
+    np.testing.assert_array_equal(adaptive.boundary, at_once.boundary)
 
 
 def test_two_components_each_outward():

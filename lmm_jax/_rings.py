@@ -343,16 +343,23 @@ def _triangle_normals(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) ->
 
 def _ring_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
     """``(N, 3)`` sums over each ring of ``(p_j - p_i) x (p_k - p_i)`` (twice its area-weighted
-    normal) in R^3; padding ``(i, i, i)`` adds nothing. Per coordinate on contiguous rows,
-    2.5 times faster than summing :func:`_triangle_normals`."""
+    normal) in R^3; padding ``(i, i, i)`` adds nothing. Per coordinate on contiguous rows, in
+    row blocks: 2.5 times faster than summing :func:`_triangle_normals` at 100k points."""
     coords = np.ascontiguousarray(points.T)
-    centre = coords[:, :, None]
-    u = coords[:, np.ascontiguousarray(tris[:, :, 1])] - centre
-    v = coords[:, np.ascontiguousarray(tris[:, :, 2])] - centre
-    normal = np.empty((len(points), 3))
-    for d, (a, b) in enumerate(((1, 2), (2, 0), (0, 1))):
-        normal[:, d] = np.einsum("nt,nt->n", u[a], v[b]) - np.einsum("nt,nt->n", u[b], v[a])
-    return normal
+
+    def block(t, centre):
+        u = coords[:, np.ascontiguousarray(t[:, :, 1])] - centre.T[:, :, None]
+        v = coords[:, np.ascontiguousarray(t[:, :, 2])] - centre.T[:, :, None]
+        pairs = ((1, 2), (2, 0), (0, 1))
+        return np.stack(
+            [
+                np.einsum("nt,nt->n", u[a], v[b]) - np.einsum("nt,nt->n", u[b], v[a])
+                for a, b in pairs
+            ],
+            axis=1,
+        )
+
+    return np.concatenate(_in_blocks(block, len(points), tris, points))
 
 
 def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -949,11 +956,15 @@ def _triangles_from_rings(verts, count, is_open, dtype=np.int64):
     t = max(int(n_tri.max()), 1)
     mask = ar[None, :t] < n_tri[:, None]
     nxt = np.where(ar[:t] + 1 < count[:, None], ar[:t] + 1, 0)
-    centre = np.arange(n_pts)[:, None]
-    tris = np.empty((n_pts, t, 3), dtype)
-    tris[:, :, 0] = centre
-    tris[:, :, 1] = np.where(mask, verts[:, :t], centre)
-    tris[:, :, 2] = np.where(mask, np.take_along_axis(verts, nxt, axis=1), centre)
+
+    def block(centre, v, m, n):  # in row blocks: their temporaries stay in cache
+        tris = np.empty((len(v), t, 3), dtype)
+        tris[:, :, 0] = centre[:, None]
+        tris[:, :, 1] = np.where(m, v[:, :t], centre[:, None])
+        tris[:, :, 2] = np.where(m, np.take_along_axis(v, n, axis=1), centre[:, None])
+        return tris
+
+    tris = np.concatenate(_in_blocks(block, n_pts, np.arange(n_pts), verts, mask, nxt))
     positions = np.empty((n_pts, t, 2), np.int64)
     positions[:, :, 0], positions[:, :, 1] = ar[:t], nxt
     return tris, mask, positions

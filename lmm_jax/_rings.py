@@ -281,11 +281,11 @@ def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
     smallest, in closed form.
 
     Three times faster than ``np.linalg.eigh`` on 100k small matrices. The eigenvalues come
-    from the trigonometric solution of the characteristic cubic (Smith 1961). Its smallest root
-    loses half the digits where the two larger ones are close (a round neighbourhood), so it is
-    refined from ``det = l1 l2 l3`` and ``c2 = l1 l2 + (l1 + l2) l3``. The normal is the
-    largest cross product of two rows of ``cov - l3 I``, accurate while ``l3`` is separated
-    from ``l2`` (it is, wherever a tangent plane exists).
+    from the trigonometric solution of the characteristic cubic (Smith 1961); where the two
+    larger ones are close (a round neighbourhood) they lose half their digits, but the smallest
+    sits at an extremum of the cosine there and does not (tested against LAPACK). The normal
+    is the largest cross product of two rows of ``cov - l3 I``, accurate while ``l3`` is
+    separated from ``l2`` (it is, wherever a tangent plane exists).
     """
     trace = a00 + a11 + a22
     q = trace / 3
@@ -300,15 +300,6 @@ def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
     phi = np.arccos(np.clip(det_b / np.maximum(2 * p**3, np.finfo(float).tiny), -1.0, 1.0)) / 3
     largest = q + 2 * p * np.cos(phi)
     small = q + 2 * p * np.cos(phi + 2 * np.pi / 3)
-    det = (
-        a00 * (a11 * a22 - a12 * a12)
-        - a01 * (a01 * a22 - a12 * a02)
-        + a02 * (a01 * a12 - a11 * a02)
-    )
-    c2 = a00 * a11 + a00 * a22 + a11 * a22 - off
-    for _ in range(2):
-        denom = c2 - small * (trace - small)
-        small = np.where(denom > 0, det / np.where(denom > 0, denom, 1.0), small)
     evals = np.stack([small, trace - largest - small, largest], axis=1)
     d00, d11, d22 = a00 - small, a11 - small, a22 - small
     pairs = (  # row0 x row1, row0 x row2, row1 x row2 of cov - small I

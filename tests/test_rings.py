@@ -176,6 +176,41 @@ def test_touching_spheres_both_outward():
     assert volume == pytest.approx(27 * 8 * np.pi / 3, rel=0.01)
 
 
+def test_closed_form_pca_matches_eigh():
+    """The closed-form 3x3 eigen solver behind the PCA planes (eq. 1) against LAPACK, on
+    generic, round (two equal large eigenvalues: the cubic's smallest root loses half its
+    digits there before refinement), flat (a zero eigenvalue) and far-translated
+    neighbourhoods."""
+    from lmm_jax._rings import _eigen_3x3
+
+    rng = np.random.default_rng(3)
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    shapes = {
+        "generic": rng.normal(size=(500, 13, 3)) * [1.0, 0.5, 0.05],
+        "round": np.c_[
+            np.cos(t := np.linspace(0, 2 * np.pi, 13, endpoint=False)),
+            np.sin(t),
+            1e-3 * rng.normal(size=13),
+        ][None].repeat(50, 0)
+        @ q.T,
+        "flat": np.c_[rng.normal(size=(50 * 13, 2)), np.zeros(50 * 13)].reshape(50, 13, 3) @ q.T,
+        "far": 1e3 + rng.normal(size=(50, 13, 3)) * [1.0, 0.7, 0.01],
+    }
+    for name, nb in shapes.items():
+        c = nb - nb.mean(axis=1, keepdims=True)
+        cov = np.einsum("mki,mkj->mij", c, c)
+        pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+        evals, frames = _eigen_3x3(*(cov[:, a, b] for a, b in pairs))
+        ref_vals, ref_vecs = np.linalg.eigh(cov)
+        scale = ref_vals[:, -1:]
+        np.testing.assert_allclose(evals / scale, ref_vals / scale, atol=1e-13, err_msg=name)
+        # Orthonormal tangent frames, perpendicular to LAPACK's normal.
+        gram = np.swapaxes(frames, 1, 2) @ frames
+        np.testing.assert_allclose(gram, np.broadcast_to(np.eye(2), gram.shape), atol=1e-14)
+        normal_error = np.einsum("mdk,md->mk", frames, ref_vecs[:, :, 0])
+        assert np.abs(normal_error).max() < 1e-10, name
+
+
 def test_ray_votes_tell_outside_from_inside(ico10):
     """The ray-parity votes alone: +1 for outward rings of a closed surface, -1 once reversed,
     never a wrong side on an open cap (rays may leave through the hole: no vote), none on a

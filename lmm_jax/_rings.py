@@ -717,18 +717,26 @@ def _local_rings(points, frames, centres, nbr, priority):
     # on the segment between it and the origin. A neighbour within _RAY_TOL of the direction
     # of a nearer one is left out, pair by pair: a farther point never removes a nearer one,
     # so points beyond the certified reach cannot change a ring this way either.
-    dist = d2.take(order)
     theta[~alive] = 0.0  # beyond n_alive, never compared
     slot = np.arange(width)[:, None]
-    for step in range(1, int(n_alive.max(initial=0))):
-        other = (slot + step) % np.maximum(n_alive, 1) * m_rows + cols  # cyclic over the alive
-        close = (slot < n_alive) & (step < n_alive)
-        close &= np.mod(theta.take(other) - theta, 2 * np.pi) < _RAY_TOL
-        if not close.any():
-            break
-        far = dist.take(other)
-        alive &= ~(close & (dist > far))
-        alive.reshape(-1)[other[close & (far > dist)]] = False
+    # Angles are sorted, so a ring with no two consecutive neighbours that close has none.
+    step_one = (slot + 1) % np.maximum(n_alive, 1) * m_rows + cols
+    near_one = (slot < n_alive) & (np.mod(theta.take(step_one) - theta, 2 * np.pi) < _RAY_TOL)
+    sub = np.flatnonzero(near_one.any(axis=0) & (n_alive > 1))
+    if sub.size:
+        # C order: the flat indices below (and the writes through keep.reshape) assume it.
+        t, dist, keep = (np.ascontiguousarray(a[:, sub]) for a in (theta, d2.take(order), alive))
+        n_sub = n_alive[sub]
+        for step in range(1, int(n_sub.max())):
+            other = (slot + step) % n_sub * sub.size + np.arange(sub.size)  # cyclic, alive only
+            close = (slot < n_sub) & (step < n_sub)
+            close &= np.mod(t.take(other) - t, 2 * np.pi) < _RAY_TOL
+            if not close.any():
+                break
+            far = dist.take(other)
+            keep &= ~(close & (dist > far))
+            keep.reshape(-1)[other[close & (far > dist)]] = False
+        alive[:, sub] = keep
 
     hull, count, tie = _graham(zx, zy, alive, priority.take(nbr), priority[centres])
     # Rotate open rings so that the open gap falls between the last and the first vertex.

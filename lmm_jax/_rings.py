@@ -676,6 +676,18 @@ def _graham(zx, zy, alive, pri, pri_centre):
     return hull // m, count, tie
 
 
+def _tangent_coords(points, frames, centres, nbr):
+    """Tangent coordinates (eq. 2) ``y0, y1`` and squared distances ``d2`` of the neighbours
+    ``nbr`` ``(M, K)`` about ``centres`` ``(M,)``, and whether each lies onto the normal (its
+    projection vanishes: it cannot be ordered by angle and is left out)."""
+    diff = points[nbr] - points[centres][:, None]
+    frame = frames[centres]
+    y0 = np.einsum("mkd,md->mk", diff, frame[:, :, 0])
+    y1 = np.einsum("mkd,md->mk", diff, frame[:, :, 1])
+    d2 = np.einsum("mkd,mkd->mk", diff, diff)
+    return y0, y1, d2, y0 * y0 + y1 * y1 <= 1e-16 * d2
+
+
 def _local_rings(points, frames, centres, nbr, priority):
     """First rings of ``centres`` from their candidate neighbours ``nbr`` ``(M, K)``.
 
@@ -688,16 +700,13 @@ def _local_rings(points, frames, centres, nbr, priority):
     nbr = nbr[:, (nbr >= 0).any(axis=0)]  # trailing padding columns off
     m_rows, width = nbr.shape
     cols = np.arange(m_rows)
-    nbr = np.ascontiguousarray(nbr.T)
     padding = nbr < 0
-    nbr = np.where(padding, centres, nbr)
-    diff = points[nbr] - points[centres]  # (K, M, n)
-    frame = frames[centres]
-    y0 = np.einsum("kmd,md->km", diff, frame[:, :, 0])  # eq. 2 in the frame's coordinates
-    y1 = np.einsum("kmd,md->km", diff, frame[:, :, 1])
-    d2 = np.einsum("kmd,kmd->km", diff, diff)
-    r2 = y0 * y0 + y1 * y1
-    on_normal = (r2 <= 1e-16 * d2) & ~padding
+    nbr = np.where(padding, centres[:, None], nbr)
+    y0, y1, d2, on_normal = (
+        np.ascontiguousarray(a.T) for a in _tangent_coords(points, frames, centres, nbr)
+    )
+    padding, nbr = np.ascontiguousarray(padding.T), np.ascontiguousarray(nbr.T)
+    on_normal &= ~padding
     theta = np.arctan2(y1, y0)
     theta[theta == -np.pi] = np.pi
     theta[on_normal | padding] = np.inf  # sorted last
@@ -777,16 +786,12 @@ def _can_change(points, frames, centres, verts, count, cand, old):
     within ``_RAY_TOL`` of the direction of one that can change the ring is offered as well:
     the kernel then decides as it would have with all candidates at once.
     """
-    centre, frame = points[centres], frames[centres]
 
     def images(idx, sel=slice(None)):  # images, unit directions, whether onto the normal
-        diff = points[np.maximum(idx, 0)] - centre[sel, None]
-        y0 = np.einsum("mkd,md->mk", diff, frame[sel, :, 0])
-        y1 = np.einsum("mkd,md->mk", diff, frame[sel, :, 1])
-        d2 = np.einsum("mkd,mkd->mk", diff, diff)
+        y0, y1, d2, on_normal = _tangent_coords(points, frames, centres[sel], np.maximum(idx, 0))
         r = np.sqrt(y0 * y0 + y1 * y1)
         inv, unit = 1.0 / np.where(idx >= 0, d2, 1.0), 1.0 / np.where(r > 0, r, 1.0)
-        return y0 * inv, y1 * inv, y0 * unit, y1 * unit, r * r <= 1e-16 * d2
+        return y0 * inv, y1 * inv, y0 * unit, y1 * unit, on_normal
 
     ax, ay, ca, sa, _ = images(verts)
     qx, qy, cq, sq, on_normal = images(cand)
@@ -919,12 +924,11 @@ def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, ver
         some = np.flatnonzero((again >= 0).any(axis=1))  # those not in the ring now
         in_ring = (again[some, :, None] == ring_now[some, None, :]).any(axis=2)
         again[some] = np.where(in_ring, -1, again[some])
-        new = _compact(np.concatenate([new, again], axis=1))
         # The rings to recompute, by their number of candidates: each block of the ring
         # kernel is then only as wide as its own rows need.
-        nb = _compact(np.concatenate([ring_now, new], axis=1))
+        nb = _compact(np.concatenate([ring_now, new, again], axis=1))
         n_cand = (nb >= 0).sum(axis=1)
-        changes = np.flatnonzero((new >= 0).any(axis=1))
+        changes = np.flatnonzero((new >= 0).any(axis=1) | (again >= 0).any(axis=1))
         changes = changes[np.argsort(n_cand[changes], kind="stable")]
         compute, nb = rows[changes], nb[changes]
         r_out = d2[:, kk + 1] if kk + 1 < q else np.full(rows.size, np.inf)

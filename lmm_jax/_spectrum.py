@@ -2,7 +2,8 @@
 
 The generalized problem ``S v = lambda M v`` is solved on the host (SciPy: dense ``eigh`` for
 small clouds, ``eigsh`` in shift-invert mode otherwise), through ``jax.pure_callback`` when
-traced so that it composes with ``jax.jit``. Gradients come from a custom VJP, never by
+traced so that it composes with ``jax.jit``; or in JAX itself (dense ``eigh``, or block LOBPCG
+for large clouds on accelerators). Gradients come from a custom VJP, never by
 unrolling the solver: ``d lambda = v^T (dS - lambda dM) v`` for M-normalised ``v``, and for
 eigenvectors one bordered sparse solve each (see :func:`eigs`).
 """
@@ -91,8 +92,127 @@ def _jax_dense(s: RingMatrix, m: RingMatrix, k: int):
         c = jax.scipy.linalg.solve_triangular(chol, half.T, lower=True)
         vals, w = jnp.linalg.eigh(0.5 * (c + c.T))
         vecs = jax.scipy.linalg.solve_triangular(chol.T, w[:, :k], lower=False)
+    return vals[:k], _fix_signs(vecs)
+
+
+# LOBPCG: iteration cap, the degree of its Chebyshev preconditioner, and the residual target
+# relative to lambda_k (dtype-dependent, see _jax_lobpcg).
+_LOBPCG_MAX_ITER = 2000
+_LOBPCG_DEGREE = 24
+_LOBPCG_TOL = {np.dtype(np.float64): 1e-10, np.dtype(np.float32): 1e-4}
+
+
+def _lobpcg_failed(converged, iterations):
+    if not bool(np.all(converged)):
+        raise RuntimeError(
+            f"eigs: LOBPCG did not converge in {int(np.max(iterations))} iterations; try "
+            "method='sparse' or a smaller k"
+        )
+
+
+@functools.partial(jax.jit, static_argnames=("k", "block", "max_iter", "degree"))
+def _lobpcg(s, m, k, block, max_iter, degree):
+    """The k smallest eigenpairs of ``S v = lambda D v`` (``D`` diagonal) by block LOBPCG.
+
+    It runs on ``A = D^(-1/2) S D^(-1/2)`` with orthonormal blocks and a Rayleigh-Ritz step on
+    ``[X, W, P]`` (Householder QR each iteration, so a nearly dependent basis is harmless).
+    The preconditioner ``W = T R`` is ``degree`` steps of Chebyshev iteration on ``A + sigma``,
+    Jacobi-scaled: the Jacobi scaling takes care of the few huge, local eigenvalues that close
+    pairs of i.i.d. points give (they make ``lambda_max / lambda_k`` ~ 1e5 at 16k points, so an
+    unpreconditioned or plain Chebyshev-filtered iteration would need thousands of steps), and
+    the polynomial cuts the iterations on the smooth part (459 -> 27 on a 16k random sphere,
+    k = 20). ``sigma`` is Weyl's estimate of ``lambda_block`` for a surface, ``4 pi block /
+    area``. The Chebyshev polynomial is positive on the whole spectrum, so ``T`` is positive
+    definite whatever its assumed interval; the interval only affects the speed.
+
+    Returns the eigenvalues, the eigenvectors (``D``-orthonormal), a convergence flag and the
+    iteration count. Converged: every residual ``|A z_j - theta_j z_j|`` of the ``k`` wanted
+    pairs is below ``tol * theta_k`` plus ``100 eps`` times the Gershgorin bound of ``A`` (the
+    rounding floor of a product with ``A``).
+    """
+    dtype = s.diagonal.dtype
+    n = s.shape[0]
+    scale = 1.0 / jnp.sqrt(m.diagonal)
+
+    def a_times(z):
+        return scale[:, None] * (s @ (scale[:, None] * z))
+
+    a_diag = s.diagonal / m.diagonal
+    a_off = jnp.abs(s.offdiag) * scale[:, None] * scale[s.columns]
+    sigma = 4.0 * jnp.pi * block / jnp.sum(m.diagonal)
+    jacobi = 1.0 / jnp.sqrt(a_diag + sigma)
+    # K = J (A + sigma) J with J = diag(jacobi) has a unit diagonal; its spectrum lies in
+    # (0, beta] (Gershgorin), and we aim the polynomial at [alpha, beta].
+    beta = 1.0 + jnp.max(jnp.sum(a_off * jacobi[:, None] * jacobi[s.columns], axis=1))
+    alpha = sigma / jnp.median(a_diag + sigma)
+    floor = 100 * jnp.finfo(dtype).eps * jnp.max(jnp.abs(a_diag) + jnp.sum(a_off, axis=1))
+    tol = _LOBPCG_TOL[np.dtype(dtype)]
+
+    def precondition(r):  # Chebyshev iteration for K y = J r from y = 0 (Saad, Alg. 12.1)
+        def k_times(y):
+            return jacobi[:, None] * (a_times(jacobi[:, None] * y) + sigma * jacobi[:, None] * y)
+
+        centre, half = (beta + alpha) / 2, (beta - alpha) / 2
+        b = jacobi[:, None] * r
+        step = b / centre
+        y, res, rho = step, b - k_times(step), half / centre
+
+        def body(_, carry):
+            y, res, step, rho = carry
+            rho_next = 1.0 / (2.0 * centre / half - rho)
+            step = rho_next * rho * step + (2.0 * rho_next / half) * res
+            return y + step, res - k_times(step), step, rho_next
+
+        y = jax.lax.fori_loop(1, degree, body, (y, res, step, rho))[0]
+        return jacobi[:, None] * y
+
+    def rayleigh_ritz(basis):
+        q = jnp.linalg.qr(basis)[0]
+        aq = a_times(q)
+        theta, w = jnp.linalg.eigh(q.T @ aq)
+        w = w[:, :block]
+        return theta[:block], q @ w, aq @ w
+
+    def residuals(theta, x, ax):
+        r = ax - x * theta
+        return r, jnp.linalg.norm(r[:, :k], axis=0) <= tol * theta[k - 1] + floor
+
+    def cond(state):
+        i, _, _, _, _, _, done = state
+        return (i < max_iter) & ~jnp.all(done)
+
+    def body(state):
+        i, theta, x, ax, p, r, _ = state
+        theta, x_new, ax = rayleigh_ritz(jnp.concatenate([x, precondition(r), p], axis=1))
+        p = x_new - x @ (x.T @ x_new)  # the step, less its part in the old block
+        r, done = residuals(theta, x_new, ax)
+        return i + 1, theta, x_new, ax, p, r, done
+
+    theta, x, ax = rayleigh_ritz(jax.random.normal(jax.random.key(0), (n, block), dtype))
+    r, done = residuals(theta, x, ax)
+    state = (0, theta, x, ax, jnp.zeros_like(x), r, done)
+    i, theta, x, _, _, _, done = jax.lax.while_loop(cond, body, state)
+    return theta[:k], scale[:, None] * x[:, :k], jnp.all(done), i
+
+
+def _jax_lobpcg(s: RingMatrix, m: RingMatrix, k: int):
+    """:func:`_lobpcg` with the sign rule, raising if it did not converge (in eager mode
+    directly, under tracing through a host callback that fails the computation)."""
+    block = min(k + max(10, k // 2), s.shape[0] // 3)  # >= k + 10, checked by eigs
+    vals, vecs, converged, iterations = _lobpcg(
+        s, m, k, block, max_iter=_LOBPCG_MAX_ITER, degree=_LOBPCG_DEGREE
+    )
+    if isinstance(converged, jax.core.Tracer):
+        jax.debug.callback(_lobpcg_failed, converged, iterations)
+    else:
+        _lobpcg_failed(converged, iterations)
+    return vals, _fix_signs(vecs)
+
+
+def _fix_signs(vecs):
+    """The sign rule of every path: the largest entry of each eigenvector is positive."""
     big = jnp.take_along_axis(vecs, jnp.argmax(jnp.abs(vecs), axis=0)[None], axis=0)
-    return vals[:k], vecs * jnp.where(big < 0, -1.0, 1.0)
+    return vecs * jnp.where(big < 0, -1.0, 1.0)
 
 
 def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs):
@@ -168,6 +288,8 @@ def _on_host(fn, shapes, *args):
 def _solve(s: RingMatrix, m: RingMatrix, k: int, method: str):
     if method == "jax-dense":
         return _jax_dense(s, m, k)
+    if method == "jax-lobpcg":
+        return _jax_lobpcg(s, m, k)
     n, dtype = s.diagonal.shape[0], s.diagonal.dtype
     shapes = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype))
     host = functools.partial(_host_eigs, k=k, method=method)
@@ -248,9 +370,13 @@ def eigs(
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
             below zero), ``"jax-dense"`` (a dense generalized ``eigh`` in JAX: no host round
             trip, so it also runs under ``jax.vmap`` and on accelerators; O(N^3), for small
-            clouds) or ``"auto"``: SciPy dense up to 500 points, sparse above. ``auto`` never
-            picks ``jax-dense``: on the CPU it is slower than SciPy's subset solver, and no
-            accelerator has been measured yet.
+            clouds), ``"jax-lobpcg"`` (block LOBPCG in JAX with a Jacobi-scaled Chebyshev
+            preconditioner: only sparse products, QR and small ``eigh``, so no host round trip
+            and it runs under ``jax.vmap`` and on accelerators; lumped mass matrix only,
+            ``k <= N / 3 - 10``) or ``"auto"``: SciPy dense up to 500 points, sparse above.
+            ``auto`` never picks the JAX paths: on the CPU both are slower than SciPy (LOBPCG
+            took 16 s against 0.6 s for a 16k random sphere, k = 20), and no accelerator has
+            been measured yet (``benchmarks/device_eigs.py`` is the check to run on one).
 
     Returns:
         ``(values, vectors)``: ``(k,)`` ascending eigenvalues (the first is ~0 per connected
@@ -276,20 +402,34 @@ def eigs(
     Raises:
         TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points; in the
             backward pass, ``ValueError`` for an eigenvector of a repeated eigenvalue.
-        RuntimeError: the shift-invert factorization failed or ARPACK did not converge (in
-            eager mode; under ``jit`` the same message arrives wrapped by the runtime).
+        RuntimeError: the shift-invert factorization failed, or ARPACK or LOBPCG did not
+            converge (in eager mode; under ``jit`` the same message arrives wrapped by the
+            runtime).
 
     A cloud with several connected components has one zero eigenvalue per component; ``eigs``
     warns when that is so.
     """
     points = _validate.kernel_points(points, rings)
     k = _validate.integer("k", k, 1, rings.n_points - 1)
-    if method not in ("auto", "dense", "sparse", "jax-dense"):
-        raise ValueError(f"method must be 'auto', 'dense', 'sparse' or 'jax-dense', got {method!r}")
+    methods = ("auto", "dense", "sparse", "jax-dense", "jax-lobpcg")
+    if method not in methods:
+        raise ValueError(f"method must be one of {', '.join(map(repr, methods))}, got {method!r}")
     if method == "auto":
         method = "dense" if rings.n_points <= _DENSE_MAX else "sparse"
     if method == "sparse" and k >= rings.n_points - 1:
         raise ValueError(f"k must be below N - 1 = {rings.n_points - 1} with method='sparse'")
+    if method == "jax-lobpcg":
+        if not lumped:
+            raise ValueError(
+                "method='jax-lobpcg' needs the lumped mass matrix (lumped=True, the default): "
+                "the consistent one would need a solve with M in every step; use 'sparse'"
+            )
+        if k > rings.n_points // 3 - 10:
+            raise ValueError(
+                f"k must be at most N / 3 - 10 = {rings.n_points // 3 - 10} with "
+                "method='jax-lobpcg' (its search space holds three blocks of k + 10 vectors); "
+                "use 'dense' or 'jax-dense'"
+            )
     if rings.n_components > 1:
         warnings.warn(
             f"the cloud's rings form {rings.n_components} connected components, so the first "

@@ -140,7 +140,8 @@ def test_eigenvalue_gradients(ellipsoid, rng, lumped):
 
 
 @pytest.mark.parametrize(
-    ("method", "lumped"), [("sparse", True), ("dense", False), ("jax-dense", True)]
+    ("method", "lumped"),
+    [("sparse", True), ("dense", False), ("jax-dense", True), ("jax-lobpcg", True)],
 )
 def test_eigenvector_gradients(ellipsoid, rng, method, lumped):
     points, rings = ellipsoid
@@ -255,3 +256,43 @@ def test_jax_dense_solver_matches_and_vmaps(ellipsoid, lumped):
     batch = jnp.stack([x, 2.0 * x])
     both = jax.vmap(lambda p: lmm.eigs(p, rings, 4, lumped=lumped, method="jax-dense")[0])(batch)
     np.testing.assert_allclose(np.asarray(both[1]), np.asarray(both[0]) / 4, rtol=1e-8, atol=1e-9)
+
+
+def test_jax_lobpcg_matches_sparse_and_composes(ellipsoid):
+    points, rings = ellipsoid
+    ref, ref_vecs = lmm.eigs(points, rings, 8, method="sparse")
+    vals, vecs = lmm.eigs(points, rings, 8, method="jax-lobpcg")
+    np.testing.assert_allclose(np.asarray(vals), np.asarray(ref), rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(vecs)[:, 5], np.asarray(ref_vecs)[:, 5], atol=1e-8)
+    x = jnp.asarray(points)
+    grad = jax.jit(jax.grad(lambda p: lmm.eigs(p, rings, 8, method="jax-lobpcg")[0][5]))
+    grad_ref = jax.grad(lambda p: lmm.eigs(p, rings, 8, method="sparse")[0][5])
+    np.testing.assert_allclose(np.asarray(grad(x)), np.asarray(grad_ref(x)), atol=1e-9)
+    batch = jnp.stack([x, 2.0 * x])
+    both = jax.vmap(lambda p: lmm.eigs(p, rings, 4, method="jax-lobpcg")[0])(batch)
+    np.testing.assert_allclose(np.asarray(both[1]), np.asarray(both[0]) / 4, rtol=1e-8, atol=1e-9)
+
+
+def test_jax_lobpcg_on_a_random_sphere():
+    """Near-repeated clusters (l = 1..4) and the huge local eigenvalues of close point pairs."""
+    points = lmm.random_sphere(2000, seed=7)
+    rings = lmm.build_rings(points)
+    ref, _ = lmm.eigs(points, rings, 25, method="sparse")
+    vals, vecs = lmm.eigs(points, rings, 25, method="jax-lobpcg")
+    np.testing.assert_allclose(np.asarray(vals), np.asarray(ref), rtol=1e-9, atol=1e-9)
+    mass = lmm.mass_matrix(points, rings, lumped=True)
+    gram = np.asarray(vecs.T @ (mass @ vecs))
+    np.testing.assert_allclose(gram, np.eye(25), atol=1e-9)
+
+
+def test_jax_lobpcg_refuses_and_fails_clearly(ellipsoid, monkeypatch):
+    points, rings = ellipsoid
+    with pytest.raises(ValueError, match="lumped mass matrix"):
+        lmm.eigs(points, rings, 5, lumped=False, method="jax-lobpcg")
+    with pytest.raises(ValueError, match="k must be at most N / 3 - 10 = 190"):
+        lmm.eigs(points, rings, 191, method="jax-lobpcg")
+    monkeypatch.setattr(lmm._spectrum, "_LOBPCG_MAX_ITER", 2)
+    with pytest.raises(RuntimeError, match="LOBPCG did not converge in 2 iterations"):
+        lmm.eigs(points, rings, 5, method="jax-lobpcg")
+    with pytest.raises(RuntimeError, match="LOBPCG did not converge"):
+        jax.jit(lambda p: lmm.eigs(p, rings, 5, method="jax-lobpcg")[0])(jnp.asarray(points))

@@ -127,8 +127,7 @@ def _lobpcg(s, m, k, block, max_iter, degree):
 
     Returns the eigenvalues, the eigenvectors (``D``-orthonormal), a convergence flag and the
     iteration count. Converged: every residual ``|A z_j - theta_j z_j|`` of the ``k`` wanted
-    pairs is below ``tol * theta_k`` plus ``100 eps`` times the Gershgorin bound of ``A`` (the
-    rounding floor of a product with ``A``).
+    pairs is below ``tol * theta_k`` plus the rounding floor of a product with ``A``.
     """
     dtype = s.diagonal.dtype
     n = s.shape[0]
@@ -145,7 +144,11 @@ def _lobpcg(s, m, k, block, max_iter, degree):
     # (0, beta] (Gershgorin), and we aim the polynomial at [alpha, beta].
     beta = 1.0 + jnp.max(jnp.sum(a_off * jacobi[:, None] * jacobi[s.columns], axis=1))
     alpha = sigma / jnp.median(a_diag + sigma)
-    floor = 100 * jnp.finfo(dtype).eps * jnp.max(jnp.abs(a_diag) + jnp.sum(a_off, axis=1))
+    # The rounding floor of |A z| for a unit vector z spread over the cloud: eps times the RMS
+    # absolute row sum of A (the largest row sum would make every start vector converged in
+    # float32, where a few close pairs give row sums 1e5 times the typical one).
+    row = jnp.abs(a_diag) + jnp.sum(a_off, axis=1)
+    floor = 10 * jnp.finfo(dtype).eps * jnp.sqrt(jnp.mean(row**2))
     tol = _LOBPCG_TOL[np.dtype(dtype)]
 
     def precondition(r):  # Chebyshev iteration for K y = J r from y = 0 (Saad, Alg. 12.1)
@@ -373,7 +376,8 @@ def eigs(
             clouds), ``"jax-lobpcg"`` (block LOBPCG in JAX with a Jacobi-scaled Chebyshev
             preconditioner: only sparse products, QR and small ``eigh``, so no host round trip
             and it runs under ``jax.vmap`` and on accelerators; lumped mass matrix only,
-            ``k <= N / 3 - 10``) or ``"auto"``: SciPy dense up to 500 points, sparse above.
+            ``k <= N / 3 - 10``; in float32 the eigenvalues come within about 1e-4 of
+            float64's) or ``"auto"``: SciPy dense up to 500 points, sparse above.
             ``auto`` never picks the JAX paths: on the CPU both are slower than SciPy (LOBPCG
             took 16 s against 0.6 s for a 16k random sphere, k = 20), and no accelerator has
             been measured yet (``benchmarks/device_eigs.py`` is the check to run on one).

@@ -274,8 +274,11 @@ def test_jax_lobpcg_matches_sparse_and_composes(ellipsoid):
 
 
 def test_jax_lobpcg_on_a_random_sphere():
-    """Near-repeated clusters (l = 1..4) and the huge local eigenvalues of close point pairs."""
+    """Near-repeated clusters (l = 1..4) and the huge local eigenvalue of a close point pair
+    (here 2e-6 apart: 4e7 times the typical diagonal of M^-1 S)."""
     points = lmm.random_sphere(2000, seed=7)
+    close = points[0] + np.array([1e-6, 2e-6, 0.0])
+    points = np.concatenate([points, close[None] / np.linalg.norm(close)])
     rings = lmm.build_rings(points)
     ref, _ = lmm.eigs(points, rings, 25, method="sparse")
     vals, vecs = lmm.eigs(points, rings, 25, method="jax-lobpcg")
@@ -283,6 +286,11 @@ def test_jax_lobpcg_on_a_random_sphere():
     mass = lmm.mass_matrix(points, rings, lumped=True)
     gram = np.asarray(vecs.T @ (mass @ vecs))
     np.testing.assert_allclose(gram, np.eye(25), atol=1e-9)
+    # float32 converges too (to its rounding floor; a floor set by the largest row of M^-1 S
+    # would take the random start's Ritz values as converged).
+    single, _ = lmm.eigs(jnp.asarray(points, jnp.float32), rings, 25, method="jax-lobpcg")
+    assert single.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(single)[1:], np.asarray(ref)[1:], rtol=1e-3)
 
 
 def test_jax_lobpcg_refuses_and_fails_clearly(ellipsoid, monkeypatch):

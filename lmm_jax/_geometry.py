@@ -43,34 +43,76 @@ class TriangleGeometry(NamedTuple):
     valid: jax.Array
 
 
-def _geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
-    p = points[rings.triangles]  # (N, T, 3, n)
-    e1 = p[:, :, 1] - p[:, :, 0]
-    e2 = p[:, :, 2] - p[:, :, 0]
-    g11 = jnp.sum(e1 * e1, axis=-1)
-    g12 = jnp.sum(e1 * e2, axis=-1)
-    g22 = jnp.sum(e2 * e2, axis=-1)
+class _Parts(NamedTuple):
+    """The geometry of the ring triangles coordinate by coordinate, all ``(N, T)``: what the
+    kernels use. ``e1`` and ``e2`` hold one array per ambient coordinate. Building every
+    quantity from these flat arrays, and stacking only where a caller wants the
+    :class:`TriangleGeometry` layout, is what keeps the kernels fast: gathering whole rows,
+    ``points[rings.triangles]`` of shape ``(N, T, 3, n)``, and reducing over the short last
+    axis was 8 times slower (area at 100k points on the CPU: 108 ms against 13 ms), and XLA
+    did not undo the stack-then-slice of ``cot``."""
+
+    e1: tuple
+    e2: tuple
+    g11: jax.Array
+    g12: jax.Array
+    g22: jax.Array
+    root: jax.Array  # sqrt(det g) = twice the area; 0 where not valid
+    inv_det: jax.Array
+    inv_root: jax.Array
+    valid: jax.Array
+
+    @property
+    def area(self) -> jax.Array:
+        return 0.5 * self.root
+
+    def cot(self, corner: int) -> jax.Array:
+        """Cotangent of the angle at corner 0 (``i``), 1 (``j``) or 2 (``k``)."""
+        # cot = (a . b) / |a x b| with |a x b| = sqrt(det) for every corner of the triangle.
+        dot = (self.g12, self.g11 - self.g12, self.g22 - self.g12)[corner]
+        return dot * self.inv_root
+
+
+def _parts(points: jax.Array, rings: Rings) -> _Parts:
+    # Corner 0 of every triangle, padding included, is the row's own point: no gather.
+    cols = [points[:, d] for d in range(points.shape[1])]
+    j, k = rings.triangles[..., 1], rings.triangles[..., 2]
+    e1 = tuple(c[j] - c[:, None] for c in cols)
+    e2 = tuple(c[k] - c[:, None] for c in cols)
+    g11 = sum(a * a for a in e1)
+    g12 = sum(a * b for a, b in zip(e1, e2, strict=True))
+    g22 = sum(b * b for b in e2)
     det = g11 * g22 - g12 * g12  # Gram determinant: |e1 x e2|^2 in any R^n
     eps = jnp.finfo(points.dtype).eps
     valid = rings.triangle_mask & (det > (100 * eps) ** 2 * g11 * g22)
     det_safe = jnp.where(valid, det, 1.0)
-    root = jnp.where(valid, jnp.sqrt(det_safe), 0.0)
-    inv_det = jnp.where(valid, 1.0 / det_safe, 0.0)
-    inv_root = jnp.where(valid, 1.0 / jnp.sqrt(det_safe), 0.0)
-    ginv = jnp.stack([g22 * inv_det, -g12 * inv_det, g11 * inv_det], axis=-1)
-    # cot = (a . b) / |a x b| with |a x b| = sqrt(det) for every corner of the triangle.
-    cot = jnp.stack([g12, g11 - g12, g22 - g12], axis=-1) * inv_root[..., None]
-    grad_j = ginv[..., 0, None] * e1 + ginv[..., 1, None] * e2
-    grad_k = ginv[..., 1, None] * e1 + ginv[..., 2, None] * e2
-    hat = jnp.stack([-(grad_j + grad_k), grad_j, grad_k], axis=2)
-    return TriangleGeometry(
-        edges=jnp.stack([e1, e2], axis=2),
-        metric=jnp.stack([g11, g12, g22], axis=-1),
-        inverse_metric=ginv,
-        area=0.5 * root,
-        cot=cot,
-        hat_gradients=hat,
+    return _Parts(
+        e1=e1,
+        e2=e2,
+        g11=g11,
+        g12=g12,
+        g22=g22,
+        root=jnp.where(valid, jnp.sqrt(det_safe), 0.0),
+        inv_det=jnp.where(valid, 1.0 / det_safe, 0.0),
+        inv_root=jnp.where(valid, 1.0 / jnp.sqrt(det_safe), 0.0),
         valid=valid,
+    )
+
+
+def _geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
+    q = _parts(points, rings)
+    ginv = (q.g22 * q.inv_det, -q.g12 * q.inv_det, q.g11 * q.inv_det)
+    grad_j = [ginv[0] * a + ginv[1] * b for a, b in zip(q.e1, q.e2, strict=True)]
+    grad_k = [ginv[1] * a + ginv[2] * b for a, b in zip(q.e1, q.e2, strict=True)]
+    grad_i = [-(a + b) for a, b in zip(grad_j, grad_k, strict=True)]
+    return TriangleGeometry(
+        edges=jnp.stack([jnp.stack(q.e1, -1), jnp.stack(q.e2, -1)], axis=2),
+        metric=jnp.stack([q.g11, q.g12, q.g22], axis=-1),
+        inverse_metric=jnp.stack(ginv, axis=-1),
+        area=q.area,
+        cot=jnp.stack([q.cot(c) for c in range(3)], axis=-1),
+        hat_gradients=jnp.stack([jnp.stack(g, -1) for g in (grad_i, grad_j, grad_k)], axis=2),
+        valid=q.valid,
     )
 
 
@@ -86,7 +128,7 @@ def triangle_geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
         :class:`TriangleGeometry`, in the dtype of ``points``. Differentiable with respect to
         ``points``; padded and degenerate triangles give exact zeros.
     """
-    return _geometry(_validate.kernel_points(points, rings), rings)
+    return jax.jit(_geometry)(_validate.kernel_points(points, rings), rings)
 
 
 def ring_sum(values: jax.Array, geo: TriangleGeometry) -> jax.Array:

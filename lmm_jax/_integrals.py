@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _validate
-from ._geometry import _geometry, ring_sum
+from ._geometry import _parts
 from ._matrices import mass_matrix
 from ._rings import Rings
 
@@ -66,8 +66,7 @@ def area(points: jax.Array, rings: Rings) -> jax.Array:
 
 @jax.jit
 def _area(points: jax.Array, rings: Rings) -> jax.Array:
-    geo = _geometry(points, rings)
-    return jnp.sum(ring_sum(geo.area, geo)) / 3.0
+    return jnp.sum(_parts(points, rings).area) / 3.0
 
 
 def pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
@@ -80,9 +79,10 @@ def pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
     cov = jnp.einsum("nki,nkj->nij", centred, centred)
     _, vecs = jnp.linalg.eigh(cov)
     normal = vecs[:, :, 0]
-    geo = _geometry(points, rings)
-    e = jax.lax.stop_gradient(geo.edges)
-    ring_normal = ring_sum(jnp.cross(e[:, :, 0], e[:, :, 1]), geo)
+    q = _parts(jax.lax.stop_gradient(points), rings)
+    ring_normal = jnp.stack(
+        [jnp.sum(jnp.where(q.valid, c, 0.0), axis=1) for c in _cross(q.e1, q.e2)], -1
+    )
     sign = jnp.where(jnp.sum(normal * ring_normal, axis=-1) < 0, -1.0, 1.0)
     return normal * sign[:, None]
 
@@ -136,7 +136,15 @@ def _volume(points: jax.Array, rings: Rings, method: str) -> jax.Array:
     if method == "pca":
         m = mass_matrix(points, rings)
         return jnp.sum(x * (m @ pca_normals(points, rings))) / 3.0
-    geo = _geometry(points, rings)
-    p = x[rings.triangles]
-    det = jnp.sum(p[:, :, 0] * jnp.cross(p[:, :, 1], p[:, :, 2]), axis=-1)
-    return jnp.sum(ring_sum(det, geo)) / 18.0
+    # Coordinate by coordinate, like the kernels of _geometry; the triangle (i, j, k) spans
+    # the tetrahedron x_i . (x_j x x_k) / 6 with the centroid, weighted 1/3.
+    cols = [x[:, d] for d in range(3)]
+    j, k = rings.triangles[..., 1], rings.triangles[..., 2]
+    cross = _cross([c[j] for c in cols], [c[k] for c in cols])
+    det = sum(c[:, None] * w for c, w in zip(cols, cross, strict=True))
+    return jnp.sum(jnp.where(_parts(points, rings).valid, det, 0.0)) / 18.0
+
+
+def _cross(a, b):
+    """``a x b`` for vectors given as three coordinate arrays each."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])

@@ -17,7 +17,7 @@ import scipy.sparse as sp
 from jax.experimental import sparse as jsparse
 
 from . import _validate
-from ._geometry import _geometry, ring_sum
+from ._geometry import _parts
 from ._rings import Rings
 
 __all__ = ["RingMatrix", "mass_matrix", "stiffness_matrix"]
@@ -146,10 +146,13 @@ def mass_matrix(points: jax.Array, rings: Rings, lumped: bool = False) -> RingMa
 
 @functools.partial(jax.jit, static_argnames="lumped")
 def _mass(points: jax.Array, rings: Rings, lumped: bool) -> RingMatrix:
-    geo = _geometry(points, rings)
-    a = jnp.where(geo.valid, geo.area / 12.0, 0.0)
-    off = symmetrize_pattern(scatter_to_slots(jnp.stack([a, a], axis=-1), rings), rings)
-    diag = ring_sum(geo.area, geo) / 6.0
+    q = _parts(points, rings)
+    # The area is already zero where not valid; masking it again is what makes XLA's CPU
+    # fusion compute the geometry once for both the diagonal and the off-diagonal (measured
+    # at 100k points: 32 ms against 89 ms, and 190 ms against 340 ms to compile).
+    a = jnp.where(q.valid, q.area, 0.0)
+    off = symmetrize_pattern(scatter_to_slots(jnp.stack([a, a], axis=-1) / 12.0, rings), rings)
+    diag = jnp.sum(a, axis=1) / 6.0
     if lumped:
         return RingMatrix(diag + jnp.sum(off, axis=1), None, rings.neighbors)
     return RingMatrix(diag, off, rings.neighbors)
@@ -185,10 +188,10 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
 
 @functools.partial(jax.jit, static_argnames="symmetrize")
 def _stiffness(points: jax.Array, rings: Rings, symmetrize: str) -> RingMatrix:
-    geo = _geometry(points, rings)
-    # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k).
-    w = -0.5 * jnp.stack([geo.cot[..., 2], geo.cot[..., 1]], axis=-1)
-    a = scatter_to_slots(jnp.where(geo.valid[..., None], w, 0.0), rings)
+    q = _parts(points, rings)
+    # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k); cot is zero
+    # on padded and degenerate triangles.
+    a = scatter_to_slots(-0.5 * jnp.stack([q.cot(2), q.cot(1)], axis=-1), rings)
     if symmetrize == "average":
         off = symmetrize_pattern(a, rings)
     else:

@@ -7,11 +7,13 @@ with respect to both, and a vmap over points (no Python loop). Fields are per po
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
 from . import _validate
-from ._geometry import _geometry, ring_sum, safe_divide
+from ._geometry import _parts, safe_divide
 from ._rings import Rings
 
 __all__ = ["gradient", "divergence", "laplacian"]
@@ -37,17 +39,28 @@ def gradient(points: jax.Array, rings: Rings, f: jax.Array) -> jax.Array:
     """
     points = _validate.kernel_points(points, rings)
     f, shape = _channels("f", f, rings, points.dtype)
-    geo = _geometry(points, rings)
-    t = rings.triangles
-    d1 = f[t[:, :, 1]] - f[t[:, :, 0]]  # (N, T, m)
-    d2 = f[t[:, :, 2]] - f[t[:, :, 0]]
-    gi = geo.inverse_metric[:, :, None, :]
-    c1 = d1 * gi[..., 0] + d2 * gi[..., 1]
-    c2 = d1 * gi[..., 1] + d2 * gi[..., 2]
-    grad_t = c1[..., None] * geo.edges[:, :, None, 0] + c2[..., None] * geo.edges[:, :, None, 1]
-    total = ring_sum(geo.area[:, :, None, None] * grad_t, geo)
-    out = safe_divide(total, ring_sum(geo.area, geo))
-    return out.reshape((rings.n_points,) + shape + (rings.dim,))
+    return _gradient(points, rings, f).reshape((rings.n_points,) + shape + (rings.dim,))
+
+
+def _differences(f, rings):
+    """``f_j - f_i`` and ``f_k - f_i`` over the ring triangles: ``(N, T, m)`` for ``(N, m)``."""
+    j, k = rings.triangles[..., 1], rings.triangles[..., 2]
+    return f[j] - f[:, None], f[k] - f[:, None]
+
+
+@jax.jit
+def _gradient(points, rings, f):
+    q = _parts(points, rings)
+    d1, d2 = _differences(f, rings)
+    # Area times the inverse metric of eq. 4: (g22, -g12, g11) / (2 sqrt(det)).
+    w = [0.5 * g[..., None] * q.inv_root[..., None] for g in (q.g22, -q.g12, q.g11)]
+    c1 = d1 * w[0] + d2 * w[1]
+    c2 = d1 * w[1] + d2 * w[2]
+    total = [
+        jnp.sum(c1 * a[..., None] + c2 * b[..., None], axis=1)
+        for a, b in zip(q.e1, q.e2, strict=True)
+    ]
+    return safe_divide(jnp.stack(total, axis=-1), jnp.sum(q.area, axis=1))
 
 
 def divergence(points: jax.Array, rings: Rings, vector_field: jax.Array) -> jax.Array:
@@ -70,22 +83,21 @@ def divergence(points: jax.Array, rings: Rings, vector_field: jax.Array) -> jax.
         )
     shape = v.shape[1:-1]
     v = v.reshape(v.shape[0], -1, rings.dim)
-    geo = _geometry(points, rings)
-    t = rings.triangles
-    dv1 = v[t[:, :, 1]] - v[t[:, :, 0]]  # (N, T, m, n)
-    dv2 = v[t[:, :, 2]] - v[t[:, :, 0]]
-    e1 = geo.edges[:, :, None, 0]
-    e2 = geo.edges[:, :, None, 1]
-    gi = geo.inverse_metric[:, :, None, :]
-    dot = lambda a, b: jnp.sum(a * b, axis=-1)  # noqa: E731
-    div_t = (
-        gi[..., 0] * dot(dv1, e1)
-        + gi[..., 1] * dot(dv1, e2)
-        + gi[..., 1] * dot(dv2, e1)
-        + gi[..., 2] * dot(dv2, e2)
-    )
-    out = safe_divide(ring_sum(geo.area[:, :, None] * div_t, geo), ring_sum(geo.area, geo))
-    return out.reshape((rings.n_points,) + shape)
+    return _divergence(points, rings, v).reshape((rings.n_points,) + shape)
+
+
+@jax.jit
+def _divergence(points, rings, v):
+    q = _parts(points, rings)
+    w = [0.5 * g[..., None] * q.inv_root[..., None] for g in (q.g22, -q.g12, q.g11)]
+    # sum_d of (v_j - v_i) . e1 and the like, coordinate by coordinate (v is (N, m, n)).
+    dots = [0.0, 0.0, 0.0, 0.0]
+    for d, (a, b) in enumerate(zip(q.e1, q.e2, strict=True)):
+        dv1, dv2 = _differences(v[..., d], rings)
+        a, b = a[..., None], b[..., None]
+        dots = [dots[0] + dv1 * a, dots[1] + dv1 * b, dots[2] + dv2 * a, dots[3] + dv2 * b]
+    div_t = w[0] * dots[0] + w[1] * (dots[1] + dots[2]) + w[2] * dots[3]
+    return safe_divide(jnp.sum(div_t, axis=1), jnp.sum(q.area, axis=1))
 
 
 def laplacian(
@@ -111,13 +123,15 @@ def laplacian(
     """
     points = _validate.kernel_points(points, rings)
     f, shape = _channels("f", f, rings, points.dtype)
-    geo = _geometry(points, rings)
-    t = rings.triangles
-    fi = f[t[:, :, 0]]
+    return _laplacian(points, rings, f, normalized).reshape((rings.n_points,) + shape)
+
+
+@functools.partial(jax.jit, static_argnames="normalized")
+def _laplacian(points, rings, f, normalized):
+    q = _parts(points, rings)
+    d1, d2 = _differences(f, rings)
     # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k).
-    w_j = 0.5 * geo.cot[..., 2:3]
-    w_k = 0.5 * geo.cot[..., 1:2]
-    out = ring_sum(w_j * (f[t[:, :, 1]] - fi) + w_k * (f[t[:, :, 2]] - fi), geo)
+    out = jnp.sum(0.5 * (q.cot(2)[..., None] * d1 + q.cot(1)[..., None] * d2), axis=1)
     if normalized:
-        out = safe_divide(out, ring_sum(geo.area, geo) / 3.0)
-    return out.reshape((rings.n_points,) + shape)
+        out = safe_divide(out, jnp.sum(q.area, axis=1) / 3.0)
+    return out

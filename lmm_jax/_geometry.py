@@ -99,6 +99,7 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
     )
 
 
+@jax.jit
 def _geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
     q = _parts(points, rings)
     ginv = (q.g22 * q.inv_det, -q.g12 * q.inv_det, q.g11 * q.inv_det)
@@ -128,13 +129,7 @@ def triangle_geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
         :class:`TriangleGeometry`, in the dtype of ``points``. Differentiable with respect to
         ``points``; padded and degenerate triangles give exact zeros.
     """
-    return jax.jit(_geometry)(_validate.kernel_points(points, rings), rings)
-
-
-def ring_sum(values: jax.Array, geo: TriangleGeometry) -> jax.Array:
-    """Sum ``(N, T, ...)`` per-triangle values over each ring, masked."""
-    mask = geo.valid.reshape(geo.valid.shape + (1,) * (values.ndim - 2))
-    return jnp.sum(jnp.where(mask, values, 0.0), axis=1)
+    return _geometry(_validate.kernel_points(points, rings), rings)
 
 
 def safe_divide(num: jax.Array, den: jax.Array) -> jax.Array:

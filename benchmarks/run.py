@@ -713,6 +713,32 @@ def worker(kind: str, points_file: str, repeat: int) -> dict:
             area = float(mass.sum())
             extra = {"rings": rings.stats()}
             del rings, mass  # the next call starts from the same memory state
+    elif kind == "kernels":
+        import jax
+
+        jax.config.update("jax_enable_x64", True)
+        import lmm_jax as lmm
+
+        rings = lmm.build_rings(pts)
+        x = jax.device_put(np.asarray(pts, dtype=np.float64))
+        f = x[:, 0]
+        rss_setup, hwm_setup = maxrss_mib(), vm_hwm_mib()
+        kernels = {
+            "mass_matrix": lambda: lmm.mass_matrix(x, rings),
+            "mass_matrix(lumped=True)": lambda: lmm.mass_matrix(x, rings, lumped=True),
+            "stiffness_matrix": lambda: lmm.stiffness_matrix(x, rings),
+            "area": lambda: lmm.area(x, rings),
+            "volume": lambda: lmm.volume(x, rings),
+            "laplacian": lambda: lmm.laplacian(x, rings, f),
+            "gradient": lambda: lmm.gradient(x, rings, f),
+            "jax.grad(area)": lambda: jax.grad(lmm.area)(x, rings),
+            "jax.grad(volume)": lambda: jax.grad(lmm.volume)(x, rings),
+        }
+        for name, fn in kernels.items():
+            times = [timed(lambda fn=fn: jax.block_until_ready(fn()))[1] for _ in range(4)]
+            calls.append({"kernel": name, "cold_s": times[0], "warm_s": min(times[1:])})
+        area = float(lmm.area(x, rings))
+        extra = {}
     elif kind == "rl":
         import robust_laplacian
 
@@ -783,6 +809,8 @@ def section_speed(quick: bool) -> dict:
             mine = run_worker("ours", f, repeat=2, timeout=timeout)
             theirs = run_worker("rl", f, repeat=2, timeout=timeout)
             raw.append({"n": n, "ours": mine, "rl": theirs})
+            if n == sizes[0]:
+                raw[-1]["kernels"] = run_worker("kernels", f, repeat=1, timeout=timeout)
             print(f"  speed n={n}: ours {mine}, rl {theirs}", file=sys.stderr)
 
     t = call_s
@@ -897,6 +925,24 @@ def section_speed(quick: bool) -> dict:
             mem_rows,
         ),
     ]
+    kern = raw[0].get("kernels", {})
+    if kern.get("calls"):
+        text += [
+            "",
+            f"The kernels on the same {raw[0]['n']:,} points, in another fresh subprocess after "
+            "`build_rings` (points already on the device): cold = first call (tracing and "
+            "compilation included), warm = best of the next three.",
+            "",
+            md_table(
+                ["kernel", "cold (s)", "warm (s)"],
+                [
+                    [f"`{c['kernel']}`", f"{c['cold_s']:.3f}", f"{c['warm_s']:.3f}"]
+                    for c in kern["calls"]
+                ],
+            ),
+        ]
+    elif kern:
+        errors.append(f"kernels: {kern.get('error')}")
     if quick:
         text += ["", f"`--quick`: the {SPEED_SIZES[1]:,}-point rows are skipped."]
     if errors:
@@ -1034,7 +1080,7 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="skip the 1M-point speed rows")
     ap.add_argument("--out", type=Path, default=HERE / "results", help="output folder")
     ap.add_argument("--data", type=Path, default=DATA, help="folder with spot/cheburashka.npz")
-    ap.add_argument("--worker", choices=["ours", "rl"], help=argparse.SUPPRESS)
+    ap.add_argument("--worker", choices=["ours", "rl", "kernels"], help=argparse.SUPPRESS)
     ap.add_argument("--points", help=argparse.SUPPRESS)
     ap.add_argument("--repeat", type=int, default=2, help=argparse.SUPPRESS)
     args = ap.parse_args(argv)

@@ -167,8 +167,16 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
     ``min(A_ij, A_ji)`` otherwise (eq. 25): no coupling unless each point is in the other's
     ring, and the better-shaped triangles where both are. The diagonal is minus the row sum, so
     constants are in the kernel; ``S`` approximates ``-Delta`` weakly (``u^T S u`` is the
-    Dirichlet energy) and its generalized eigenvalues with the mass matrix are ``>= 0`` up to
-    obtuse-triangle effects.
+    Dirichlet energy).
+
+    Departure from eq. 24: ``"average"`` drops a positive coupling (an obtuse-angle weight)
+    of an edge that only one of its two end points has in its ring. In a consistent mesh the
+    same triangle's other edges, from the other rings, balance such a weight; an edge that
+    only one ring has lacks that balance, and eq. 24 as printed then made ``S`` indefinite
+    (an eigenvalue of -2335 against lambda_1 = 11.1 on 2000 i.i.d. points in the unit square,
+    -3217 on cheburashka). With the drop, and with ``"select"``, no negative eigenvalue was
+    found on any cloud tested (planar squares and disks, spheres, a hemisphere, the
+    paper's grids, spot, cheburashka).
 
     Args:
         points: ``(N, n)`` float32 or float64.
@@ -194,6 +202,8 @@ def _stiffness(points: jax.Array, rings: Rings, symmetrize: str) -> RingMatrix:
     a = scatter_to_slots(-0.5 * jnp.stack([q.cot(2), q.cot(1)], axis=-1), rings)
     if symmetrize == "average":
         off = symmetrize_pattern(a, rings)
+        one_sided = rings.in_ring != rings.in_ring.reshape(-1)[rings.twin]
+        off = jnp.where(one_sided & (off > 0), 0.0, off)  # see the docstring
     else:
         at = a.reshape(-1)[rings.twin]
         off = jnp.where((a <= 0) & (at <= 0), jnp.maximum(a, at), jnp.minimum(a, at))

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 import scipy.sparse.linalg as spla
 
 import lmm_jax as lmm
@@ -304,3 +305,18 @@ def test_jax_lobpcg_refuses_and_fails_clearly(ellipsoid, monkeypatch):
         lmm.eigs(points, rings, 5, method="jax-lobpcg")
     with pytest.raises(RuntimeError, match="LOBPCG did not converge"):
         jax.jit(lambda p: lmm.eigs(p, rings, 5, method="jax-lobpcg")[0])(jnp.asarray(points))
+
+
+def test_average_stiffness_stays_positive_semidefinite_at_an_unsampled_boundary():
+    """i.i.d. points in the unit square: slivers along the convex hull leave edges that only
+    one of their end points has in its ring, and eq. 24 as printed gave an eigenvalue of -2335
+    here (shift-invert near zero never sees it; LOBPCG, which finds the smallest, does)."""
+    points = np.random.default_rng(0).random((2000, 2))
+    rings = lmm.build_rings(points)
+    s = lmm.stiffness_matrix(points, rings, "average").to_scipy().toarray()
+    m = np.asarray(lmm.mass_matrix(points, rings, lumped=True).diagonal)
+    low = scipy.linalg.eigh(s, np.diag(m), eigvals_only=True, subset_by_index=[0, 1])
+    assert low[0] >= -1e-8 * low[1]
+    sparse, _ = lmm.eigs(points, rings, 4, method="sparse")
+    lobpcg, _ = lmm.eigs(points, rings, 4, method="jax-lobpcg")
+    np.testing.assert_allclose(np.asarray(lobpcg), np.asarray(sparse), rtol=1e-8, atol=1e-8)

@@ -485,12 +485,15 @@ OURS_VARIANTS = (
     ("ours_lumped", {"lumped": True}),
     ("ours_consistent", {"lumped": False}),
     ("ours_select", {"symmetrize": "select"}),
+    ("ours_raw", {"symmetrize": "average-raw"}),
 )
 OURS_LABELS = {
     "ours_lumped": 'ours, defaults (`lumped=True`, `symmetrize="average"`)',
     "ours_consistent": "ours, `lumped=False`",
     "ours_select": 'ours, `symmetrize="select"` (eq. 25)',
+    "ours_raw": 'ours, `symmetrize="average-raw"` (eq. 24 as printed)',
 }
+RAW = dict(OURS_VARIANTS)["ours_raw"]
 
 
 def hemisphere_exact() -> np.ndarray:
@@ -594,6 +597,7 @@ def section_shapes(data_dir: Path) -> dict:
     notes = Footnotes()
     tested = tuple(OURS_LABELS.items()) + (
         ("ours_normals", "ours, defaults, mesh normals given (`build_rings(points, normals=...)`)"),
+        ("ours_normals_raw", 'ours, mesh normals given, `symmetrize="average-raw"`'),
         ("rl", "robust_laplacian (points only)"),
     )
     for name in SHAPES:
@@ -618,10 +622,11 @@ def section_shapes(data_dir: Path) -> dict:
         try:
             rings_n = lmm.build_rings(p, normals=base.vertex_normals(p, faces))
             r["rings_normals"] = rings_n.stats()
-            got = timed(ours_vals, p, rings_n, SHAPE_K)
-            r["vals"]["ours_normals"], r["seconds"]["ours_normals"] = got
+            for key, kw in (("ours_normals", {}), ("ours_normals_raw", RAW)):
+                r["vals"][key], r["seconds"][key] = timed(ours_vals, p, rings_n, SHAPE_K, **kw)
         except Exception as exc:  # noqa: BLE001
             r["vals"]["ours_normals"] = r["rings_normals"] = short_error(exc)
+            r["vals"]["ours_normals_raw"] = r["rings_normals"]
         r["vals"]["rl"], r["seconds"]["rl"] = timed(rl_vals, p, SHAPE_K)
         fem = igl_vals(p, faces, SHAPE_K)
         for m in IGL_MASS:

@@ -644,9 +644,10 @@ def _parser() -> argparse.ArgumentParser:
     )
     spectrum.add_argument(
         "--symmetrize",
-        choices=("average", "select"),
+        choices=("average", "average-raw", "select"),
         default="average",
-        help="stiffness symmetrisation: average (eq. 24, default) or select (eq. 25)",
+        help="stiffness symmetrisation: average (eq. 24 without one-sided positive weights, "
+        "default), average-raw (eq. 24 as printed) or select (eq. 25)",
     )
     spectrum.add_argument(
         "--method",

@@ -176,20 +176,27 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
     (an eigenvalue of -2335 against lambda_1 = 11.1 on 2000 i.i.d. points in the unit square,
     -3217 on cheburashka). With the drop, and with ``"select"``, no negative eigenvalue was
     found on any cloud tested (planar squares and disks, spheres, a hemisphere, the
-    paper's grids, spot, cheburashka).
+    paper's grids, spot, cheburashka). ``"average-raw"`` is eq. 24 verbatim. It can be
+    indefinite where rings disagree, which breaks the conjugate gradients of
+    :func:`lmm_jax.poisson` and :func:`lmm_jax.heat`, and shift-invert ``eigs`` then silently
+    skips the negative eigenvalues. Where it is definite it can be the more accurate one:
+    cheburashka's eigenvalues 1..30 with the mesh's normals given come within 1.85% of linear
+    FEM on its mesh, against 3.00% with the drop. On spot the two agree to 0.01%.
 
     Args:
         points: ``(N, n)`` float32 or float64.
         rings: from :func:`lmm_jax.build_rings`.
-        symmetrize: ``"select"`` (eq. 25) or ``"average"`` (eq. 24).
+        symmetrize: ``"select"`` (eq. 25), ``"average"`` (eq. 24 with the drop above) or
+            ``"average-raw"`` (eq. 24 as printed).
 
     Returns:
         :class:`RingMatrix`, symmetric, in the dtype of ``points``. Differentiable with respect
         to ``points`` (at ties of eq. 25 the derivative is the average of both sides).
     """
-    if symmetrize not in ("select", "average"):
+    if symmetrize not in ("select", "average", "average-raw"):
         raise ValueError(
-            f"symmetrize must be 'select' (eq. 25) or 'average' (eq. 24), got {symmetrize!r}"
+            "symmetrize must be 'select' (eq. 25), 'average' or 'average-raw' (eq. 24), got "
+            f"{symmetrize!r}"
         )
     return _stiffness(_validate.kernel_points(points, rings), rings, symmetrize)
 
@@ -200,10 +207,11 @@ def _stiffness(points: jax.Array, rings: Rings, symmetrize: str) -> RingMatrix:
     # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k); cot is zero
     # on padded and degenerate triangles.
     a = scatter_to_slots(-0.5 * jnp.stack([q.cot(2), q.cot(1)], axis=-1), rings)
-    if symmetrize == "average":
+    if symmetrize.startswith("average"):
         off = symmetrize_pattern(a, rings)
-        one_sided = rings.in_ring != rings.in_ring.reshape(-1)[rings.twin]
-        off = jnp.where(one_sided & (off > 0), 0.0, off)  # see the docstring
+        if symmetrize == "average":  # see the docstring
+            one_sided = rings.in_ring != rings.in_ring.reshape(-1)[rings.twin]
+            off = jnp.where(one_sided & (off > 0), 0.0, off)
     else:
         at = a.reshape(-1)[rings.twin]
         off = jnp.where((a <= 0) & (at <= 0), jnp.maximum(a, at), jnp.minimum(a, at))

@@ -363,13 +363,15 @@ def eigs(
             paper's mesh-FEM row there, and is also the more accurate on i.i.d. random spheres
             (E_max 0.0023 against 0.0031 at 16k points), the Neumann hemisphere (0.23% against
             0.39%) and the 64 x 64 flat torus (0.24% against 1.7%).
-        symmetrize: ``"average"`` (eq. 24, default) or ``"select"`` (eq. 25). Chosen by
-            measurement: the paper found eq. 25 better on its non-uniform samplings, but on
-            these rings, which agree with their neighbours almost everywhere, eq. 24 is as good
-            or better: equal on spheres, hemisphere and torus, and on real shapes eigenvalues
-            1..30 within 0.16% (spot) and 7.0% (cheburashka) of linear FEM on their meshes
-            against 0.21% and 11.3%, because eq. 25 drops the coupling of every edge that only
-            one of its end points has in its ring.
+        symmetrize: ``"average"`` (eq. 24, default, without the positive weights of edges
+            that only one ring has, see :func:`lmm_jax.stiffness_matrix`), ``"average-raw"``
+            (eq. 24 as printed) or ``"select"`` (eq. 25). Chosen by measurement: the paper
+            found eq. 25 better on its non-uniform samplings, but on these rings, which agree
+            with their neighbours almost everywhere, eq. 24 is as good or better: equal on
+            spheres, hemisphere and torus, and on real shapes eigenvalues 1..30 within 0.16%
+            (spot) and 8.1% (cheburashka) of linear FEM on their meshes against 0.21% and
+            11.3%, because eq. 25 drops the coupling of every edge that only one of its end
+            points has in its ring.
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
             below zero), ``"jax-dense"`` (a dense generalized ``eigh`` in JAX: no host round
             trip, so it also runs under ``jax.vmap`` and on accelerators; O(N^3), for small

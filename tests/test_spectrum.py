@@ -317,6 +317,8 @@ def test_average_stiffness_stays_positive_semidefinite_at_an_unsampled_boundary(
     m = np.asarray(lmm.mass_matrix(points, rings, lumped=True).diagonal)
     low = scipy.linalg.eigh(s, np.diag(m), eigvals_only=True, subset_by_index=[0, 1])
     assert low[0] >= -1e-8 * low[1]
+    raw = lmm.stiffness_matrix(points, rings, "average-raw").to_scipy().toarray()
+    assert scipy.linalg.eigh(raw, np.diag(m), eigvals_only=True, subset_by_index=[0, 0])[0] < -1e3
     sparse, _ = lmm.eigs(points, rings, 4, method="sparse")
     lobpcg, _ = lmm.eigs(points, rings, 4, method="jax-lobpcg")
     np.testing.assert_allclose(np.asarray(lobpcg), np.asarray(sparse), rtol=1e-8, atol=1e-8)

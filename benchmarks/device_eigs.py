@@ -4,6 +4,8 @@ Run from the repository root, on a machine with an accelerator (or on the CPU, t
 
     python benchmarks/device_eigs.py                # 100k random sphere points, k = 50
     python benchmarks/device_eigs.py --n 20000      # smaller
+    PYTHONPATH=. python benchmarks/device_eigs.py   # uninstalled: lmm_jax needs only JAX,
+                                                    # NumPy and SciPy (the device image has them)
 
 The rings are built once on the host. Then, for ``method="sparse"`` (SciPy shift-invert on the
 host, the matrices copied back and forth) and ``method="jax-lobpcg"`` (all on the device), each

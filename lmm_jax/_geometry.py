@@ -66,6 +66,11 @@ class _Parts(NamedTuple):
     def area(self) -> jax.Array:
         return 0.5 * self.root
 
+    def area_inverse_metric(self) -> tuple[jax.Array, jax.Array, jax.Array]:
+        """The area times ``(g^11, g^12, g^22)`` (eq. 4): ``(g22, -g12, g11) / (2 sqrt(det))``,
+        the weights of the area-averaged gradient and divergence (eq. 9, 10)."""
+        return tuple(0.5 * g * self.inv_root for g in (self.g22, -self.g12, self.g11))
+
     def cot(self, corner: int) -> jax.Array:
         """Cotangent of the angle at corner 0 (``i``), 1 (``j``) or 2 (``k``)."""
         # cot = (a . b) / |a x b| with |a x b| = sqrt(det) for every corner of the triangle.

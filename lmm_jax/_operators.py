@@ -52,8 +52,7 @@ def _differences(f, rings):
 def _gradient(points, rings, f):
     q = _parts(points, rings)
     d1, d2 = _differences(f, rings)
-    # Area times the inverse metric of eq. 4: (g22, -g12, g11) / (2 sqrt(det)).
-    w = [0.5 * g[..., None] * q.inv_root[..., None] for g in (q.g22, -q.g12, q.g11)]
+    w = [g[..., None] for g in q.area_inverse_metric()]
     c1 = d1 * w[0] + d2 * w[1]
     c2 = d1 * w[1] + d2 * w[2]
     total = [
@@ -89,7 +88,7 @@ def divergence(points: jax.Array, rings: Rings, vector_field: jax.Array) -> jax.
 @jax.jit
 def _divergence(points, rings, v):
     q = _parts(points, rings)
-    w = [0.5 * g[..., None] * q.inv_root[..., None] for g in (q.g22, -q.g12, q.g11)]
+    w = [g[..., None] for g in q.area_inverse_metric()]
     # sum_d of (v_j - v_i) . e1 and the like, coordinate by coordinate (v is (N, m, n)).
     dots = [0.0, 0.0, 0.0, 0.0]
     for d, (a, b) in enumerate(zip(q.e1, q.e2, strict=True)):

@@ -178,9 +178,8 @@ def test_touching_spheres_both_outward():
 
 def test_closed_form_pca_matches_eigh():
     """The closed-form 3x3 eigen solver behind the PCA planes (eq. 1) against LAPACK, on
-    generic, round (two equal large eigenvalues: the cubic's smallest root loses half its
-    digits there before refinement), flat (a zero eigenvalue) and far-translated
-    neighbourhoods."""
+    generic, round (two equal large eigenvalues, where the cubic's two larger roots lose half
+    their digits), flat (a zero eigenvalue) and far-translated neighbourhoods."""
     from lmm_jax._rings import _eigen_3x3
 
     rng = np.random.default_rng(3)

@@ -136,12 +136,15 @@ def _volume(points: jax.Array, rings: Rings, method: str) -> jax.Array:
     if method == "pca":
         m = mass_matrix(points, rings)
         return jnp.sum(x * (m @ pca_normals(points, rings))) / 3.0
-    # The triangle (i, j, k) spans the tetrahedron x_i . (x_j x x_k) / 6 with the centroid,
-    # weighted 1/3; with x_j = x_i + e1 and x_k = x_i + e2 that is x_i . (e1 x e2) / 6, from
-    # the edges the other kernels use.
-    q = _parts(points, rings)
-    det = sum(x[:, d, None] * c for d, c in enumerate(_cross(q.e1, q.e2)))
-    return jnp.sum(jnp.where(q.valid, det, 0.0)) / 18.0
+    # Coordinate by coordinate, like the kernels of _geometry; the triangle (i, j, k) spans
+    # the tetrahedron x_i . (x_j x x_k) / 6 with the centroid, weighted 1/3. (Written as
+    # x_i . (e1 x e2) from the shared edges it is 6x faster, but rounds differently, and
+    # notebook 03's optimisation, whose closest-pair check sits near its bound, then fails.)
+    cols = [x[:, d] for d in range(3)]
+    j, k = rings.triangles[..., 1], rings.triangles[..., 2]
+    cross = _cross([c[j] for c in cols], [c[k] for c in cols])
+    det = sum(c[:, None] * w for c, w in zip(cols, cross, strict=True))
+    return jnp.sum(jnp.where(_parts(points, rings).valid, det, 0.0)) / 18.0
 
 
 def _cross(a, b):

@@ -301,7 +301,7 @@ def section_fig4(quick: bool) -> dict:
         "### 1. Paper Fig. 4: E_max on uniform (geodesic icosahedral) points of the unit sphere",
         "",
         f"`lmm.icosphere(nu)`, nu = {', '.join(map(str, nus))}; `lmm.eigs(points, rings, "
-        f'{SPHERE_K}, lumped=...)` (default symmetrize="average", method="auto": {auto_text()}). '
+        f'{SPHERE_K}, lumped=...)` (default symmetrize="elements", method="auto": {auto_text()}). '
         "E_max,n = max over the 2n+1 eigenvalues of index "
         "n^2 .. (n+1)^2 - 1 of |lambda_i / (n(n+1)) - 1|. robust_laplacian: "
         f"`{RL_CALL}`; libigl: `-igl.cotmatrix(V, F)` with `igl.massmatrix(V, F, type)` on the "
@@ -351,7 +351,8 @@ def section_fig4(quick: bool) -> dict:
 
 
 RANDOM_METHODS = (
-    ("ours", "ours, defaults (lumped, eq. 24)", {}),
+    ("ours", "ours, defaults (lumped, elements)", {}),
+    ("ours_average", 'ours, `symmetrize="average"` (eq. 24)', {"symmetrize": "average"}),
     ("ours_select", 'ours, `symmetrize="select"` (eq. 25)', {"symmetrize": "select"}),
     ("ours_consistent", "ours, `lumped=False`", {"lumped": False}),
 )
@@ -484,16 +485,22 @@ def plot_random(raw: list, out_dir: Path) -> str:
 OURS_VARIANTS = (
     ("ours_lumped", {"lumped": True}),
     ("ours_consistent", {"lumped": False}),
+    ("ours_average", {"symmetrize": "average"}),
     ("ours_select", {"symmetrize": "select"}),
     ("ours_raw", {"symmetrize": "average-raw"}),
 )
 OURS_LABELS = {
-    "ours_lumped": 'ours, defaults (`lumped=True`, `symmetrize="average"`)',
+    "ours_lumped": 'ours, defaults (`lumped=True`, `symmetrize="elements"`)',
+    "ours_average": 'ours, `symmetrize="average"` (eq. 24 without one-sided positive weights)',
     "ours_consistent": "ours, `lumped=False`",
     "ours_select": 'ours, `symmetrize="select"` (eq. 25)',
     "ours_raw": 'ours, `symmetrize="average-raw"` (eq. 24 as printed)',
 }
-RAW = dict(OURS_VARIANTS)["ours_raw"]
+NORMAL_VARIANTS = (
+    ("ours_normals", {}),
+    ("ours_normals_average", dict(OURS_VARIANTS)["ours_average"]),
+    ("ours_normals_raw", dict(OURS_VARIANTS)["ours_raw"]),
+)
 
 
 def hemisphere_exact() -> np.ndarray:
@@ -597,6 +604,7 @@ def section_shapes(data_dir: Path) -> dict:
     notes = Footnotes()
     tested = tuple(OURS_LABELS.items()) + (
         ("ours_normals", "ours, defaults, mesh normals given (`build_rings(points, normals=...)`)"),
+        ("ours_normals_average", 'ours, mesh normals given, `symmetrize="average"`'),
         ("ours_normals_raw", 'ours, mesh normals given, `symmetrize="average-raw"`'),
         ("rl", "robust_laplacian (points only)"),
     )
@@ -622,11 +630,12 @@ def section_shapes(data_dir: Path) -> dict:
         try:
             rings_n = lmm.build_rings(p, normals=base.vertex_normals(p, faces))
             r["rings_normals"] = rings_n.stats()
-            for key, kw in (("ours_normals", {}), ("ours_normals_raw", RAW)):
+            for key, kw in NORMAL_VARIANTS:
                 r["vals"][key], r["seconds"][key] = timed(ours_vals, p, rings_n, SHAPE_K, **kw)
         except Exception as exc:  # noqa: BLE001
-            r["vals"]["ours_normals"] = r["rings_normals"] = short_error(exc)
-            r["vals"]["ours_normals_raw"] = r["rings_normals"]
+            r["rings_normals"] = short_error(exc)
+            for key, _ in NORMAL_VARIANTS:
+                r["vals"][key] = r["rings_normals"]
         r["vals"]["rl"], r["seconds"]["rl"] = timed(rl_vals, p, SHAPE_K)
         fem = igl_vals(p, faces, SHAPE_K)
         for m in IGL_MASS:
@@ -689,7 +698,7 @@ def section_shapes(data_dir: Path) -> dict:
             continue
         parts = [
             f"{label} {(r['vals'][key][1] / ref[1] - 1) * 100:+.1f}%"
-            for key, label in (("ours_lumped", "average"), ("ours_select", "select"), ("rl", "RL"))
+            for key, label in (("ours_lumped", "elements"), ("ours_select", "select"), ("rl", "RL"))
             if not isinstance(r["vals"][key], str)
         ]
         lam1.append(f"{r['name']}: " + ", ".join(parts))
@@ -718,7 +727,7 @@ def section_shapes(data_dir: Path) -> dict:
         md_table(["shape", "method"] + [f"lambda_{i}" for i in range(1, 9)], first_rows),
         "",
         "lambda_1 against libigl FEM (barycentric): " + "; ".join(lam1) + ". Eq. (25), "
-        '`symmetrize="select"` (the paper\'s choice; our default is eq. 24), couples two '
+        '`symmetrize="select"` (the paper\'s choice), couples two '
         "points only when each is in the other's ring (its rule (a)), so the one-sided ring "
         "edges get no stiffness at all; eq. "
         "(24) keeps them at half weight. Where one-sided edges gather along a curve, "
@@ -929,7 +938,7 @@ def section_speed(quick: bool) -> dict:
         "",
         f"`lmm.random_sphere({n}, seed={RANDOM_SEED})`, float64. Ours: "
         f"`rings = lmm.build_rings(points); vals, vecs = lmm.eigs(points, rings, {SPEED_K})` "
-        '(defaults: lumped, eq. 24, method="auto" = sparse here) with '
+        '(defaults: lumped, symmetrize="elements", method="auto" = sparse here) with '
         f"`jax.block_until_ready`. Theirs: `{RL_CALL}`, then `{EIGSH_CALL}` with k = "
         f"{SPEED_K} and eigenvectors (the shift rule lmm.eigs uses, so both ARPACK runs start "
         "from the same kind of shift). Each library runs in its own fresh subprocess and calls "

@@ -644,10 +644,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     spectrum.add_argument(
         "--symmetrize",
-        choices=("average", "average-raw", "select"),
-        default="average",
-        help="stiffness symmetrisation: average (eq. 24 without one-sided positive weights, "
-        "default), average-raw (eq. 24 as printed) or select (eq. 25)",
+        choices=("elements", "average", "average-raw", "select"),
+        default="elements",
+        help="stiffness: elements (ring triangles as linear elements counted a third, "
+        "positive semi-definite; default), average (eq. 24 without one-sided positive "
+        "weights), average-raw (eq. 24 as printed) or select (eq. 25)",
     )
     spectrum.add_argument(
         "--method",

@@ -22,6 +22,8 @@ from ._rings import Rings
 
 __all__ = ["RingMatrix", "mass_matrix", "stiffness_matrix"]
 
+SYMMETRIZE = ("select", "average", "average-raw", "elements")
+
 
 @dataclasses.dataclass(frozen=True)
 class RingMatrix:
@@ -174,29 +176,38 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
     same triangle's other edges, from the other rings, balance such a weight; an edge that
     only one ring has lacks that balance, and eq. 24 as printed then made ``S`` indefinite
     (an eigenvalue of -2335 against lambda_1 = 11.1 on 2000 i.i.d. points in the unit square,
-    -3217 on cheburashka). With the drop, and with ``"select"``, no negative eigenvalue was
-    found on any cloud tested (planar squares and disks, spheres, a hemisphere, the
-    paper's grids, spot, cheburashka). ``"average-raw"`` is eq. 24 verbatim. It can be
-    indefinite where rings disagree, which breaks the conjugate gradients of
-    :func:`lmm_jax.poisson` and :func:`lmm_jax.heat`, and shift-invert ``eigs`` then silently
-    skips the negative eigenvalues. Where it is definite it can be the more accurate one:
-    cheburashka's eigenvalues 1..30 with the mesh's normals given come within 1.85% of linear
-    FEM on its mesh, against 3.00% with the drop. On spot the two agree to 0.01%.
+    -3217 on cheburashka). ``"average-raw"`` is eq. 24 verbatim. It can be indefinite where
+    rings disagree, which breaks the conjugate gradients of :func:`lmm_jax.poisson` and
+    :func:`lmm_jax.heat`, and shift-invert ``eigs`` then silently skips the negative
+    eigenvalues.
+
+    Not in the paper: ``"elements"`` treats every ring triangle as a linear finite element
+    counted a third, as eq. 17 counts its area: ``S = sum_i sum_(t in ring(i)) K_t / 3`` with
+    ``K_t`` the cotangent element matrix of ``t`` in R^n, which also couples the edge
+    ``(j, k)`` opposite the centre (``Rings.opposite``). A sum of positive semi-definite
+    element matrices with positive weights, it is positive semi-definite by construction,
+    not by measurement. On a consistent mesh, where every triangle is in the rings of its
+    three vertices, it equals eq. 24 and the mesh's FEM matrix; where rings disagree it keeps
+    the balance of every triangle that eq. 24 loses: on 2000 i.i.d. points in the unit square
+    (no points on its edges) the first Neumann eigenvalues come within 1.3-4.2% against
+    10-45% with ``"average"``, and cheburashka's eigenvalues 1..30 within 5.2% (points only)
+    and 1.9% (mesh normals given) of linear FEM on its mesh, against 8.1% and 3.0%
+    (``benchmarks/spectrum.py``).
 
     Args:
         points: ``(N, n)`` float32 or float64.
         rings: from :func:`lmm_jax.build_rings`.
-        symmetrize: ``"select"`` (eq. 25), ``"average"`` (eq. 24 with the drop above) or
-            ``"average-raw"`` (eq. 24 as printed).
+        symmetrize: ``"select"`` (eq. 25), ``"average"`` (eq. 24 with the drop above),
+            ``"average-raw"`` (eq. 24 as printed) or ``"elements"`` (see above).
 
     Returns:
         :class:`RingMatrix`, symmetric, in the dtype of ``points``. Differentiable with respect
         to ``points`` (at ties of eq. 25 the derivative is the average of both sides).
     """
-    if symmetrize not in ("select", "average", "average-raw"):
+    if symmetrize not in SYMMETRIZE:
         raise ValueError(
-            "symmetrize must be 'select' (eq. 25), 'average' or 'average-raw' (eq. 24), got "
-            f"{symmetrize!r}"
+            "symmetrize must be 'select' (eq. 25), 'average' or 'average-raw' (eq. 24) or "
+            f"'elements', got {symmetrize!r}"
         )
     return _stiffness(_validate.kernel_points(points, rings), rings, symmetrize)
 
@@ -207,7 +218,15 @@ def _stiffness(points: jax.Array, rings: Rings, symmetrize: str) -> RingMatrix:
     # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k); cot is zero
     # on padded and degenerate triangles.
     a = scatter_to_slots(-0.5 * jnp.stack([q.cot(2), q.cot(1)], axis=-1), rings)
-    if symmetrize.startswith("average"):
+    if symmetrize == "elements":
+        # A third of each ring triangle's P1 element matrix: the edges at i as above, the
+        # edge (j, k) opposite i with the angle at i. Each contribution is added in one
+        # direction only, so the matrix is that plus its transpose.
+        n, width = rings.neighbors.shape
+        flat = rings.opposite.reshape(-1)
+        a = a.reshape(-1).at[flat].add(-0.5 * q.cot(0).reshape(-1)).reshape(n, width)
+        off = (a + a.reshape(-1)[rings.twin]) / 3.0
+    elif symmetrize.startswith("average"):
         off = symmetrize_pattern(a, rings)
         if symmetrize == "average":  # see the docstring
             one_sided = rings.in_ring != rings.in_ring.reshape(-1)[rings.twin]

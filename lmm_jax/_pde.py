@@ -38,7 +38,7 @@ def poisson(
     f: jax.Array,
     *,
     lumped: bool = False,
-    symmetrize: str = "average",
+    symmetrize: str = "elements",
     tol: float | None = None,
     maxiter: int | None = None,
 ) -> jax.Array:
@@ -53,8 +53,9 @@ def poisson(
         points: ``(N, n)`` float.
         rings: from :func:`lmm_jax.build_rings`; one connected component.
         f: ``(N,)`` right-hand side at the points.
-        lumped, symmetrize: the mass and stiffness matrices used (consistent mass and eq. 24 by
-            default; see :func:`eigs`).
+        lumped, symmetrize: the mass and stiffness matrices used (by default the consistent
+            mass matrix, eq. 15, and the positive semi-definite ``"elements"`` stiffness; see
+            :func:`lmm_jax.stiffness_matrix`).
         tol, maxiter: conjugate-gradient tolerance (relative residual; default 1e-10 in
             float64, 1e-5 in float32) and iteration cap.
 
@@ -97,7 +98,7 @@ def heat(
     *,
     steps: int = 1,
     lumped: bool = False,
-    symmetrize: str = "average",
+    symmetrize: str = "elements",
     tol: float | None = None,
     maxiter: int | None = None,
 ) -> jax.Array:

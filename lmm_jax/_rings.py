@@ -118,10 +118,14 @@ class Rings:
         triangle_mask: ``(N, T)`` bool, true for real triangles.
         triangle_slots: ``(N, T, 2)`` the slots of ``j`` and ``k`` in ``neighbors[i]``.
         neighbors: ``(N, J)`` the union pattern: ``j`` with ``j`` in ring(i) or ``i`` in
-            ring(j), real entries first (in no particular order), padded with ``i``.
+            ring(j), or ``i`` and ``j`` both vertices of a ring triangle of a third point (on
+            a consistent mesh these are the same pairs), real entries first (in no
+            particular order), padded with ``i``.
         neighbor_mask: ``(N, J)`` bool, true for real entries.
         twin: ``(N, J)`` flat index ``j * J + s`` of the entry ``(j, i)``; padding points to
             itself. ``x.reshape(-1)[twin]`` is the transposed pattern.
+        opposite: ``(N, T)`` flat index ``j * J + s`` of the entry ``(j, k)`` for the ring
+            triangle ``(i, j, k)``: the edge opposite ``i``. Padding points at ``i * J``.
         in_ring: ``(N, J)`` bool, true where ``j`` is in the ring of ``i`` (not only the
             reverse).
         boundary: ``(N,)`` bool, true where the ring is open (a boundary point).
@@ -141,6 +145,7 @@ class Rings:
     neighbors: jax.Array
     neighbor_mask: jax.Array
     twin: jax.Array
+    opposite: jax.Array
     in_ring: jax.Array
     boundary: jax.Array
     repairs: jax.Array
@@ -175,8 +180,10 @@ class Rings:
             extra = np.broadcast_to(fill, (n, width - a.shape[1]) + a.shape[2:]).astype(a.dtype)
             return jax.device_put(np.concatenate([a, extra], axis=1))
 
-        twin = np.asarray(self.twin).astype(np.int64)
-        twin = (twin // j_old) * neighbors + twin % j_old
+        def rewiden(flat):  # flat indices row * J + slot into the wider pattern
+            flat = np.asarray(flat).astype(np.int64)
+            return (flat // j_old) * neighbors + flat % j_old
+
         own = rows * neighbors + np.arange(j_old, neighbors, dtype=np.int64)
         return dataclasses.replace(
             self,
@@ -185,7 +192,8 @@ class Rings:
             triangle_slots=widen(self.triangle_slots, triangles, 0),
             neighbors=widen(self.neighbors, neighbors, rows),
             neighbor_mask=widen(self.neighbor_mask, neighbors, False),
-            twin=jax.device_put(np.concatenate([twin, own], axis=1).astype(np.int32)),
+            twin=jax.device_put(np.concatenate([rewiden(self.twin), own], 1).astype(np.int32)),
+            opposite=widen(rewiden(self.opposite).astype(np.int32), triangles, rows * neighbors),
             in_ring=widen(self.in_ring, neighbors, False),
         )
 
@@ -198,6 +206,7 @@ class Rings:
         mask = np.asarray(self.neighbor_mask)
         twin_in_ring = in_ring.reshape(-1)[np.asarray(self.twin)].reshape(in_ring.shape)
         one_sided = mask & (in_ring != twin_in_ring)
+        ring_edges = mask & (in_ring | twin_in_ring)  # not the opposite-edge-only entries
         return {
             "points": self.n_points,
             "dim": self.dim,
@@ -215,7 +224,7 @@ class Rings:
             "pca_frame": int(np.count_nonzero(repairs & REPAIR_PCA_FRAME)),
             "facing": int(np.count_nonzero(repairs & REPAIR_FACING)),
             "ray_parity": int(np.count_nonzero(repairs & REPAIR_RAY_PARITY)),
-            "one_sided_edges": float(one_sided.sum() / max(mask.sum(), 1)),
+            "one_sided_edges": float(one_sided.sum() / max(ring_edges.sum(), 1)),
         }
 
 
@@ -1005,13 +1014,18 @@ def _sorted_unique(keys: np.ndarray) -> np.ndarray:
     return keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
 
 
-def _pattern(verts, in_tri):
-    """The union neighbour pattern, twins, ring membership and the slot of each ring vertex.
+def _pattern(verts, in_tri, mask, positions):
+    """The union neighbour pattern, twins, ring membership, the slot of each ring vertex and
+    the entry of the edge opposite the centre of each ring triangle.
 
-    ``verts`` ``(N, R)`` are the ring vertex lists and ``in_tri`` marks the entries that are in
-    a ring triangle. Only the sets of ring vertices matter, not their order, so this runs
-    while the rings are being oriented; the vertex slots, reversed with the lists, then give
-    the triangle slots.
+    ``verts`` ``(N, R)`` are the ring vertex lists, ``in_tri`` marks the entries that are in
+    a ring triangle, and ``mask`` and ``positions`` (from :func:`_triangles_from_rings`) give
+    the triangles. Besides the ring edges both ways, the pattern holds the edge ``(j, k)``
+    opposite the centre of every ring triangle ``(i, j, k)``, so that the element stiffness
+    can couple it; on a consistent mesh it is a ring edge already. Only the sets of ring
+    vertices and triangles matter, not their orientation, so this runs while the rings are
+    being oriented; the vertex slots and the opposite entries ``(N, T)`` (flat indices
+    ``j * J + s``) are then reordered with the lists.
     """
     n_pts = verts.shape[0]
     rows = np.arange(n_pts, dtype=np.int64)[:, None]
@@ -1021,6 +1035,15 @@ def _pattern(verts, in_tri):
     ]
     ri, rj = np.divmod(ring_keys, n_pts)
     keys = _sorted_unique(np.concatenate([ring_keys, rj * n_pts + ri]))
+    ends = [np.take_along_axis(verts, positions[:, :, c], axis=1)[mask] for c in (0, 1)]
+    opp_keys = ends[0] * n_pts + ends[1]
+    where = np.searchsorted(keys, opp_keys)
+    missing = opp_keys[keys[np.minimum(where, keys.size - 1)] != opp_keys]
+    if missing.size:  # the set is symmetric, so (k, j) is missing too
+        mj, mk = np.divmod(missing, n_pts)
+        extra = _sorted_unique(np.concatenate([missing, mk * n_pts + mj]))
+        keys = np.insert(keys, np.searchsorted(keys, extra), extra)
+        where += np.searchsorted(extra, opp_keys)  # the keys inserted before each
     row, col = np.divmod(keys, n_pts)
     counts = np.bincount(row, minlength=n_pts)
     starts = np.concatenate([[0], np.cumsum(counts)[:-1]])
@@ -1037,7 +1060,9 @@ def _pattern(verts, in_tri):
     in_ring[row[r], slot[r]] = True
     vert_slot = np.zeros(verts.shape, np.int64)
     vert_slot[in_tri] = slot[np.searchsorted(keys, (rows * n_pts + verts)[in_tri])]
-    return neighbors, nmask, twin, in_ring, vert_slot
+    opposite = np.broadcast_to(rows * width, mask.shape).copy()  # padding: the row's slot 0
+    opposite[mask] = ends[0] * width + slot[where]
+    return neighbors, nmask, twin, in_ring, vert_slot, opposite
 
 
 def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.ndarray:
@@ -1181,7 +1206,7 @@ def build_rings(
     # NumPy's sorts and gathers release the GIL: the pattern, which depends on the sets of
     # ring vertices only, is built on another core meanwhile.
     with ThreadPoolExecutor(1) as pool:
-        pattern = pool.submit(_pattern, verts, in_tri)
+        pattern = pool.submit(_pattern, verts, in_tri, mask, positions)
         normal = _ring_normals(pts, tris) if dim == 3 else None
         flip, conflict, labels, voted = _orient_rings(
             pts,
@@ -1192,10 +1217,17 @@ def build_rings(
         )
         if dim == 3:
             flip ^= _outward(pts, normal, flip, labels)[labels]
-        neighbors, nmask, twin, in_ring, vert_slot = pattern.result()
+        neighbors, nmask, twin, in_ring, vert_slot, opposite = pattern.result()
     verts = _reverse(verts, count, flip)
     slots = np.take_along_axis(_reverse(vert_slot, count, flip), positions.reshape(n_pts, -1), 1)
     slots = slots.reshape(positions.shape) * mask[..., None]
+    # Reversing a list of c vertices turns the former triangle (i, a, b) at (c - 2 - t) mod c
+    # into (i, b, a) at t: its opposite entry is the twin of (a, b).
+    t = np.arange(mask.shape[1])
+    turned = flip[:, None] & mask
+    old_t = np.where(turned, (count[:, None] - 2 - t) % np.maximum(count, 1)[:, None], t)
+    opposite = np.take_along_axis(opposite, old_t, axis=1)
+    opposite[turned] = twin.reshape(-1)[opposite[turned]]
     owner = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
     ring_graph = sp.coo_matrix((np.ones(owner.size), (owner, neighbors[nmask])), (n_pts, n_pts))
     n_components = csgraph.connected_components(ring_graph, directed=False)[0]
@@ -1211,7 +1243,9 @@ def build_rings(
     # Back from leaf order to the caller's order: rows move, and so do index values.
     inv = np.empty_like(order)
     inv[order] = np.arange(n_pts)
-    twin_row, twin_slot = np.divmod(twin[inv], twin.shape[1])
+    width = twin.shape[1]
+    twin_row, twin_slot = np.divmod(twin[inv], width)
+    opp_row, opp_slot = np.divmod(opposite[inv], width)
     # Triangles from the (smaller) vertex lists in the caller's order: the same as mapping them.
     caller_verts = np.where(verts >= 0, order[verts], -1)[inv]
     tris = _triangles_from_rings(caller_verts, count[inv], is_open[inv], np.int32)[0]
@@ -1223,7 +1257,8 @@ def build_rings(
         triangle_slots=as32(slots[inv]),
         neighbors=as32(order[neighbors[inv]]),
         neighbor_mask=jax.device_put(nmask[inv]),
-        twin=as32(order[twin_row] * twin.shape[1] + twin_slot),
+        twin=as32(order[twin_row] * width + twin_slot),
+        opposite=as32(order[opp_row] * width + opp_slot),
         in_ring=jax.device_put(in_ring[inv]),
         boundary=jax.device_put(is_open[inv]),
         repairs=jax.device_put(repairs[inv]),

@@ -345,7 +345,7 @@ def eigs(
     k: int,
     *,
     lumped: bool = True,
-    symmetrize: str = "average",
+    symmetrize: str = "elements",
     method: str = "auto",
 ) -> tuple[jax.Array, jax.Array]:
     """The ``k`` smallest Laplace-Beltrami eigenpairs, ``S v = lambda M v`` (eq. 26).
@@ -363,15 +363,16 @@ def eigs(
             paper's mesh-FEM row there, and is also the more accurate on i.i.d. random spheres
             (E_max 0.0023 against 0.0031 at 16k points), the Neumann hemisphere (0.23% against
             0.39%) and the 64 x 64 flat torus (0.24% against 1.7%).
-        symmetrize: ``"average"`` (eq. 24, default, without the positive weights of edges
-            that only one ring has, see :func:`lmm_jax.stiffness_matrix`), ``"average-raw"``
-            (eq. 24 as printed) or ``"select"`` (eq. 25). Chosen by measurement: the paper
-            found eq. 25 better on its non-uniform samplings, but on these rings, which agree
-            with their neighbours almost everywhere, eq. 24 is as good or better: equal on
-            spheres, hemisphere and torus, and on real shapes eigenvalues 1..30 within 0.16%
-            (spot) and 8.1% (cheburashka) of linear FEM on their meshes against 0.21% and
-            11.3%, because eq. 25 drops the coupling of every edge that only one of its end
-            points has in its ring.
+        symmetrize: ``"elements"`` (default: the ring triangles as linear elements counted
+            a third, positive semi-definite by construction), ``"average"``,
+            ``"average-raw"`` (eq. 24) or ``"select"`` (eq. 25); see
+            :func:`lmm_jax.stiffness_matrix`. Chosen by measurement: all four agree on the
+            paper's grids and on spheres; where rings disagree, ``"elements"`` is the most
+            accurate. Eigenvalues 1..30 on cheburashka against linear FEM on its mesh: 5.2%
+            (points only; 8.1% ``"average"``, 7.1% ``"average-raw"``, 11.3% ``"select"``,
+            which drops the coupling of every edge that only one end point has in its ring)
+            and 1.9% with the mesh's normals given (3.0% ``"average"``); spot 0.16% with all
+            but ``"select"`` (0.21%).
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
             below zero), ``"jax-dense"`` (a dense generalized ``eigh`` in JAX: no host round
             trip, so it also runs under ``jax.vmap`` and on accelerators; O(N^3), for small

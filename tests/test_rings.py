@@ -36,6 +36,11 @@ def test_pattern_twins_and_slots(request, name):
     assert np.all(tris[:, :, 0] == i)
     for c in (0, 1):
         assert np.all(nbr[i[mask], slots[:, :, c][mask]] == tris[:, :, c + 1][mask])
+    # The entry opposite the centre of each ring triangle is (j, k).
+    opp_row, opp_slot = np.divmod(np.asarray(rings.opposite)[mask], width)
+    assert np.all(opp_row == tris[:, :, 1][mask]) and np.all(
+        nbr[opp_row, opp_slot] == tris[:, :, 2][mask]
+    )
     in_ring = np.asarray(rings.in_ring)
     assert np.all(in_ring[i[mask], slots[:, :, 0][mask]])
     assert in_ring[nmask].sum() == len(
@@ -268,6 +273,7 @@ def test_padded_rings_give_the_same_results_and_compile_once(ellipsoid):
         lmm.volume,
         lambda p, r: lmm.mass_matrix(p, r).todense(),
         lambda p, r: lmm.stiffness_matrix(p, r).todense(),
+        lambda p, r: lmm.stiffness_matrix(p, r, "elements").todense(),
         lambda p, r: lmm.distance(p, r, [0, 9]),
     ):
         np.testing.assert_allclose(fun(points, padded), fun(points, rings), rtol=1e-12, atol=1e-15)
@@ -294,5 +300,6 @@ def test_blocks_and_threads_do_not_change_the_rings(monkeypatch):
     whole = lmm.build_rings(points)
     monkeypatch.setattr(_rings, "_BLOCK", 97)
     blocks = lmm.build_rings(points)
-    for name in ("triangles", "triangle_slots", "neighbors", "twin", "repairs", "k", "knn"):
+    fields = ("triangles", "triangle_slots", "neighbors", "twin", "opposite", "repairs", "k", "knn")
+    for name in fields:
         np.testing.assert_array_equal(getattr(blocks, name), getattr(whole, name), err_msg=name)

@@ -40,7 +40,7 @@ def test_fig4_uniform_sphere(row, nu):
     for lam, n in ((20, 4), (72, 8)):
         assert round(e_max(consistent, n), 4) == FIG4["lmm"][lam][row]
         assert e_max(lumped, n) <= FIG4["fem"][lam][row] + 5e-5  # the printed digits
-    # Both symmetrizations agree on a consistent mesh (the paper: to 1e-10).
+    # The symmetrizations agree on a consistent mesh (the paper: to 1e-10).
     average, _ = lmm.eigs(points, rings, 25, lumped=False, symmetrize="average", method="sparse")
     np.testing.assert_allclose(np.asarray(average), np.asarray(consistent)[:25], atol=1e-8)
 
@@ -80,7 +80,7 @@ def test_eigenvectors_m_orthonormal_and_dense_matches_sparse(ellipsoid):
     m = np.asarray(lmm.mass_matrix(points, rings, lumped=True).todense())  # the default
     v = np.asarray(vecs_d)
     np.testing.assert_allclose(v.T @ m @ v, np.eye(10), atol=1e-10)
-    s = np.asarray(lmm.stiffness_matrix(points, rings, symmetrize="average").todense())
+    s = np.asarray(lmm.stiffness_matrix(points, rings, symmetrize="elements").todense())
     np.testing.assert_allclose(s @ v, m @ v * np.asarray(vals_d), atol=1e-8)
     # Same eigenvectors up to the documented sign rule (largest entry positive).
     np.testing.assert_allclose(
@@ -90,7 +90,7 @@ def test_eigenvectors_m_orthonormal_and_dense_matches_sparse(ellipsoid):
 
 def test_stiffness_matrix_properties(ellipsoid):
     points, rings = ellipsoid
-    for sym in ("select", "average"):
+    for sym in ("select", "average", "elements"):
         s = np.asarray(lmm.stiffness_matrix(points, rings, symmetrize=sym).todense())
         np.testing.assert_allclose(s, s.T, atol=1e-14)
         np.testing.assert_allclose(s.sum(axis=1), 0.0, atol=1e-12)  # constants in the kernel
@@ -307,18 +307,27 @@ def test_jax_lobpcg_refuses_and_fails_clearly(ellipsoid, monkeypatch):
         jax.jit(lambda p: lmm.eigs(p, rings, 5, method="jax-lobpcg")[0])(jnp.asarray(points))
 
 
-def test_average_stiffness_stays_positive_semidefinite_at_an_unsampled_boundary():
-    """i.i.d. points in the unit square: slivers along the convex hull leave edges that only
-    one of their end points has in its ring, and eq. 24 as printed gave an eigenvalue of -2335
-    here (shift-invert near zero never sees it; LOBPCG, which finds the smallest, does)."""
+def test_stiffness_at_an_unsampled_boundary():
+    """i.i.d. points in the unit square, none on its edges: slivers along the convex hull leave
+    edges that only one of their end points has in its ring. Eq. 24 as printed gave an
+    eigenvalue of -2335 here (shift-invert near zero never sees it; LOBPCG, which finds the
+    smallest, does); "average" and "elements" stay semi-definite, and "elements" also keeps
+    the first Neumann eigenvalues pi^2 (a^2 + b^2) within 5% where "average" is 10-45% off."""
     points = np.random.default_rng(0).random((2000, 2))
     rings = lmm.build_rings(points)
-    s = lmm.stiffness_matrix(points, rings, "average").to_scipy().toarray()
-    m = np.asarray(lmm.mass_matrix(points, rings, lumped=True).diagonal)
-    low = scipy.linalg.eigh(s, np.diag(m), eigvals_only=True, subset_by_index=[0, 1])
-    assert low[0] >= -1e-8 * low[1]
-    raw = lmm.stiffness_matrix(points, rings, "average-raw").to_scipy().toarray()
-    assert scipy.linalg.eigh(raw, np.diag(m), eigvals_only=True, subset_by_index=[0, 0])[0] < -1e3
+    m = np.diag(np.asarray(lmm.mass_matrix(points, rings, lumped=True).diagonal))
+
+    def lowest(symmetrize, count):
+        s = lmm.stiffness_matrix(points, rings, symmetrize).to_scipy().toarray()
+        return scipy.linalg.eigh(s, m, eigvals_only=True, subset_by_index=[0, count - 1])
+
+    exact = np.pi**2 * np.sort([a * a + b * b for a in range(4) for b in range(4)])[:10]
+    for symmetrize in ("average", "elements"):
+        low = lowest(symmetrize, 10)
+        assert low[0] >= -1e-8 * low[1], symmetrize
+    assert np.abs(low[1:] / exact[1:] - 1).max() < 0.05
+    assert np.abs(lowest("average", 10)[1:] / exact[1:] - 1).max() > 0.1
+    assert lowest("average-raw", 1)[0] < -1e3
     sparse, _ = lmm.eigs(points, rings, 4, method="sparse")
     lobpcg, _ = lmm.eigs(points, rings, 4, method="jax-lobpcg")
     np.testing.assert_allclose(np.asarray(lobpcg), np.asarray(sparse), rtol=1e-8, atol=1e-8)

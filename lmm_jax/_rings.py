@@ -34,6 +34,12 @@ yet certain are redone with twice as many, up to ``k_max``; a closed ring is rec
 a new neighbour can change it (its image lies beyond the ring), with the earlier candidates along
 that neighbour's direction, so the result is the ring of all ``k_max`` neighbours at once. Points
 that stay open are the boundary.
+
+Thin parts and narrow gaps (R^3). Where two faces of the surface come closer than the sampling
+(touching feet, an arm against the body), first rings join them. After the rings are oriented,
+the two faces' ring normals face each other across the gap; a ring that reaches a point whose
+oriented ring normal faces more than 90 degrees away from its own is rebuilt once, in the plane
+of its own ring normal and without such points, and the rings are oriented again.
 """
 
 from __future__ import annotations
@@ -69,7 +75,7 @@ REPAIR_UNCERTIFIED = 2  # not certified at the largest K: a farther point could 
 REPAIR_ORIENTATION = 4  # lists a shared triangle against a neighbour (non-orientable or folded)
 REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out of the ring
 REPAIR_PCA_FRAME = 16  # open in the plane of the given normal, closed in the PCA plane
-REPAIR_FACING = 32  # neighbours whose given normals face the other way were left out
+REPAIR_FACING = 32  # neighbours whose (given or ring) normals face the other way were left out
 REPAIR_RAY_PARITY = 64  # its side was decided by ray parity against its neighbours' propagation
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
@@ -95,6 +101,16 @@ _BLOCK = 8192
 # radius; the threshold was chosen on cheburashka with its mesh's normals (eigenvalues 1..30
 # against FEM: 2.5% mean at -0.3, 1.7% at -0.6, 2.1% at -0.8; 2.7% with no filter).
 _FACING = -0.6
+# Without given normals, the oriented ring normals of a first pass stand in for them (R^3):
+# a ring that reaches a point whose ring normal faces more than 90 degrees away is rebuilt in
+# the plane of its own ring normal without such points, and the new ring is kept unless it
+# grows beyond _FACING_GROWTH times the old one's area (it then lost genuine neighbours at a
+# crease, where ring normals turn that far too). Chosen on cheburashka from points alone
+# (eigenvalues 1..30 against FEM on its mesh, area): no rebuild 5.2%, +0.92%; cosine -0.6:
+# 5.0%, +1.38%; 0: 2.1%, +1.50%; 0 with the growth limit 1.5: 2.25%, +0.20% (1.2: 2.6%,
+# +0.04%; -0.3 and 1.2: 3.8%, +0.40%). Spot: 0.16% -> 0.14%, 6 rings rebuilt.
+_FACING_RINGS = 0.0
+_FACING_GROWTH = 1.5
 # Ray hits closer than this (in ring edges) along the ray are one crossing of the surface;
 # measured on two spheres 0.15-0.6 spacings apart (rings left inward: 3-43 at 0.05 against 36-87
 # counting a third of the hits, 3000 points each).
@@ -384,7 +400,9 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
     return np.linalg.norm(total, axis=(1, 2)) / np.maximum(each, 1e-300)
 
 
-def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None):
+def _orient_rings(
+    points, tris, mask, frames_oriented: bool = False, votes=None, always_vote: bool = False
+):
     """Choose each ring's orientation so that rings sharing a triangle traverse it alike.
 
     Rings come out counter-clockwise in their own PCA frame, whose sign is arbitrary. Two rings
@@ -402,7 +420,9 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None)
     given, returns an absolute opinion per ring (+1 keep, -1 reverse, 0 none; see
     :func:`_ray_votes`); then the signs are also improved by majority rounds, each ring taking
     the sign its vote and its neighbours' shared triangles favour, and kept if that disagrees
-    less, counting triangles and votes alike. Returns ``(flip, conflict, labels, voted)``:
+    less, counting triangles and votes alike; with ``always_vote`` also where all rings agree
+    (rings rebuilt after a first pass that needed the votes can agree on a part turned inside
+    out). Returns ``(flip, conflict, labels, voted)``:
     rings to reverse, rings that still disagree with a neighbour (non-orientable surface or
     inconsistent rings), the connected component of each point, and the rings whose side the
     votes decided against the propagated signs.
@@ -466,7 +486,7 @@ def _orient_rings(points, tris, mask, frames_oriented: bool = False, votes=None)
     if frames_oriented and np.count_nonzero(rel < 0) <= np.count_nonzero(bad):
         sign, bad = np.ones(n_pts), rel < 0
     voted = np.zeros(n_pts, bool)
-    if bad.any() and votes is not None:
+    if votes is not None and (bad.any() or always_vote):
         vote = votes()
 
         def cost(s):  # shared triangles and votes that disagree with the signs s
@@ -839,20 +859,23 @@ def _compact(a: np.ndarray) -> np.ndarray:
     return a[:, : max(int((a >= 0).sum(axis=1).max()), 1)]
 
 
-def _adaptive_rings(pts, frames, tree, dist, idx, todo, k0, k_max, priority, verbose, facing=None):
+def _adaptive_rings(
+    pts, frames, tree, dist, idx, todo, k0, k_max, priority, verbose, facing=None, cos_min=_FACING
+):
     """Rings of the points ``todo`` with adaptive K (see the module docstring).
 
     Starts from the ``k0`` nearest neighbours in ``idx`` and doubles K where a ring is not
-    certain, up to ``k_max``. With unit normals ``facing``, candidates whose normal faces away
-    from the centre's are left out. Returns per-row arrays for ``todo``: ring vertices
-    (padded with -1), count, open, tie, certified, on-normal and the K used.
+    certain, up to ``k_max``. With unit normals ``facing``, candidates whose normal makes a
+    cosine below ``cos_min`` with the centre's are left out. Returns per-row arrays for
+    ``todo``: ring vertices (padded with -1), count, open, tie, certified, on-normal and the
+    K used.
     """
 
     def drop_facing(centres, cand):
         if facing is None:
             return cand
         cos = np.einsum("md,mkd->mk", facing[centres], facing[np.maximum(cand, 0)])
-        return np.where(cos < _FACING, -1, cand)
+        return np.where(cos < cos_min, -1, cand)
 
     m_rows = todo.size
     verts = np.full((m_rows, k0), -1, np.int64)
@@ -1101,6 +1124,32 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     return retried
 
 
+def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, rebuild):
+    """Rebuild, in place on ``frames`` and ``ring``, the rings that reach a point whose
+    oriented ring normal faces away (see ``_FACING_RINGS``); returns the rows replaced.
+
+    ``verts``, ``tris``, ``mask``, ``normal`` and ``flip`` are the assembled first pass (ring
+    normals from :func:`_ring_normals`, orientation from :func:`_orient_rings`). Without given
+    normals this is what tells the far face of a thin part or a narrow gap: there the first
+    rings join both faces, but orientation (with the ray votes) still turns most ring
+    normals outward on each face, so across the gap they face each other.
+    """
+    unit = normal * np.where(flip, -1.0, 1.0)[:, None]
+    unit /= np.maximum(np.linalg.norm(unit, axis=1, keepdims=True), 1e-300)
+    cos = np.einsum("md,mkd->mk", unit, unit[np.maximum(verts, 0)])
+    redo = np.flatnonzero(((cos < _FACING_RINGS) & (verts >= 0)).any(axis=1))
+    if redo.size == 0:
+        return redo
+    frames[redo] = _normal_frames(unit[redo])
+    out = rebuild(redo, unit, _FACING_RINGS)
+    new_tris, new_mask, _ = _triangles_from_rings(out[0], out[1], out[2])
+    new_tris[:, :, 0] = redo[:, None]  # the centres: the rows of ``out`` are ``redo``
+    old_area = np.linalg.norm(_triangle_normals(pts, tris[redo], mask[redo]), axis=2).sum(1)
+    new_area = np.linalg.norm(_triangle_normals(pts, new_tris, new_mask), axis=2).sum(1)
+    keep = (~out[2] | ring[2][redo]) & (new_area <= _FACING_GROWTH * old_area)
+    return _replace_rows(ring, redo, out, keep)
+
+
 def build_rings(
     points,
     k: int | None = None,
@@ -1128,7 +1177,8 @@ def build_rings(
             consistently oriented (either side), they also keep the far face of a thin part or
             a narrow gap out of the rings (``REPAIR_FACING``); with arbitrary signs they give
             the planes only. A ring that stays open in the given plane is retried in the PCA
-            plane (``REPAIR_PCA_FRAME``).
+            plane (``REPAIR_PCA_FRAME``). Without normals, the oriented ring normals of a first
+            pass do the same for thin parts and narrow gaps in R^3 (see the module docstring).
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
@@ -1188,9 +1238,9 @@ def build_rings(
         given = _validate.host_normals(normals, pts.shape)[order]
         frames = _normal_frames(given)
 
-    def rebuild(todo, facing=None):
+    def rebuild(todo, facing=None, cos_min=_FACING):
         return _adaptive_rings(
-            pts, frames, tree, dist, idx, todo, k0, k_max, order, verbose, facing
+            pts, frames, tree, dist, idx, todo, k0, k_max, order, verbose, facing, cos_min
         )
 
     ring = list(rebuild(np.arange(n_pts)))
@@ -1198,26 +1248,43 @@ def build_rings(
         retried = np.zeros(n_pts, np.uint8)
     else:
         retried = _repair_with_normals(pts, given, frames, idx[:, : kp + 1], ring, rebuild)
-    verts, count, is_open, tie, certified, on_normal, k_used = ring
-    verts = verts[:, : max(int(count.max()), 1)]
-    # The mask and the list positions depend on the counts only, so they hold after reversal.
-    tris, mask, positions = _triangles_from_rings(verts, count, is_open)
-    in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
-    # NumPy's sorts and gathers release the GIL: the pattern, which depends on the sets of
-    # ring vertices only, is built on another core meanwhile.
-    with ThreadPoolExecutor(1) as pool:
-        pattern = pool.submit(_pattern, verts, in_tri, mask, positions)
-        normal = _ring_normals(pts, tris) if dim == 3 else None
-        flip, conflict, labels, voted = _orient_rings(
-            pts,
-            tris,
-            mask,
-            frames_oriented=normals is not None,
-            votes=(lambda: _ray_votes(pts, tris, mask, normal)) if dim == 3 else None,
-        )
-        if dim == 3:
-            flip ^= _outward(pts, normal, flip, labels)[labels]
-        neighbors, nmask, twin, in_ring, vert_slot, opposite = pattern.result()
+
+    def assemble(always_vote=False):
+        verts = ring[0][:, : max(int(ring[1].max()), 1)]
+        count, is_open = ring[1], ring[2]
+        # The mask and the list positions depend on the counts only, so they hold after
+        # reversal.
+        tris, mask, positions = _triangles_from_rings(verts, count, is_open)
+        in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
+        # NumPy's sorts and gathers release the GIL: the pattern, which depends on the sets of
+        # ring vertices only, is built on another core meanwhile.
+        with ThreadPoolExecutor(1) as pool:
+            pattern = pool.submit(_pattern, verts, in_tri, mask, positions)
+            normal = _ring_normals(pts, tris) if dim == 3 else None
+            flip, conflict, labels, voted = _orient_rings(
+                pts,
+                tris,
+                mask,
+                frames_oriented=normals is not None,
+                votes=(lambda: _ray_votes(pts, tris, mask, normal)) if dim == 3 else None,
+                always_vote=always_vote,
+            )
+            if dim == 3:
+                flip ^= _outward(pts, normal, flip, labels)[labels]
+            return verts, tris, mask, positions, normal, flip, conflict, voted, pattern.result()
+
+    verts, tris, mask, positions, normal, flip, conflict, voted, pattern = assemble()
+    if dim == 3 and normals is None:
+        rebuilt = _separate_facing(pts, frames, ring, verts, tris, mask, normal, flip, rebuild)
+        if rebuilt.size:
+            retried[rebuilt] |= REPAIR_FACING
+            # The rebuilt rings can agree on a consistent orientation that has a part inside
+            # out (two faces bridged by the rings left): where the first pass needed the ray
+            # votes, the second one takes them too.
+            again = assemble(always_vote=bool(conflict.any()))
+            verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
+    _, count, is_open, tie, certified, on_normal, k_used = ring
+    neighbors, nmask, twin, in_ring, vert_slot, opposite = pattern
     verts = _reverse(verts, count, flip)
     slots = np.take_along_axis(_reverse(vert_slot, count, flip), positions.reshape(n_pts, -1), 1)
     slots = slots.reshape(positions.shape) * mask[..., None]

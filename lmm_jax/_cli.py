@@ -602,8 +602,9 @@ def _parser() -> argparse.ArgumentParser:
         "ring; orientation: the ring disagrees with a neighbour, a non-orientable or folded "
         "surface; on_normal: a neighbour on the normal line was left out; ray_parity: the "
         "ring's side was decided by ray parity against its neighbours, where rings cross a "
-        "thin gap; with --normals, pca_frame: the ring closed only in the PCA plane, facing: "
-        "neighbours whose normals face away were left out), open rings, "
+        "thin gap; facing: neighbours whose normals (given, or the rings' own) face away were "
+        "left out; with --normals, pca_frame: the ring closed only in the PCA plane), open "
+        "rings, "
         "connected components, the area, and the volume when the surface is closed and in R^3."
         "\n\n" + _FORMATS_HELP,
     )

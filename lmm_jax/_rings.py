@@ -1162,6 +1162,7 @@ def build_rings(
     k_pca: int | None = None,
     k_max: int | None = None,
     normals=None,
+    separate_gaps: bool = True,
     verbose: bool = False,
 ) -> Rings:
     """Build the first rings of a point cloud (paper section 2.1, eq. 1-2).
@@ -1182,8 +1183,16 @@ def build_rings(
             consistently oriented (either side), they also keep the far face of a thin part or
             a narrow gap out of the rings (``REPAIR_FACING``); with arbitrary signs they give
             the planes only. A ring that stays open in the given plane is retried in the PCA
-            plane (``REPAIR_PCA_FRAME``). Without normals, the oriented ring normals of a first
-            pass do the same for thin parts and narrow gaps in R^3 (see the module docstring).
+            plane (``REPAIR_PCA_FRAME``).
+        separate_gaps: without ``normals`` in R^3, rebuild once the rings that reach a point
+            whose oriented ring normal faces more than 90 degrees away (the other face across
+            a gap thinner than the sampling; see the module docstring). Measured: cheburashka's
+            area error 0.92% -> 0.20% and eigenvalues 1..30 5.2% -> 2.25% against FEM on its
+            mesh; two unit spheres 0.1 apart come apart (two components). But on a closed part
+            thinner than the sampling whose rim is sharper than the spacing (a 0.05-thin
+            ellipsoid, 8000 points) it also drops genuine rim neighbours: area -0.04% ->
+            -1.11%, volume (``allow_open=True``) -0.99% -> -4.85%. There give normals, or pass
+            ``False``.
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
@@ -1279,7 +1288,7 @@ def build_rings(
             return verts, tris, mask, positions, normal, flip, conflict, voted, pattern.result()
 
     verts, tris, mask, positions, normal, flip, conflict, voted, pattern = assemble()
-    if dim == 3 and normals is None:
+    if dim == 3 and normals is None and separate_gaps:
         rebuilt = _separate_facing(pts, frames, ring, verts, tris, mask, normal, flip, rebuild)
         if rebuilt.size:
             retried[rebuilt] |= REPAIR_FACING

@@ -169,12 +169,10 @@ def _inward(points, rings, offset):
     return np.einsum("ij,ij->i", normal, points - centre) < 0
 
 
-def test_touching_spheres_both_outward(monkeypatch):
+def test_touching_spheres_both_outward():
     # Two spheres a third of a spacing apart: rings across the gap tie them into one
     # component, and relative orientation alone turned one whole sphere inward (volume -100%).
     # Ray parity votes keep both outward; only rings at the contact can stay wrong.
-    from lmm_jax import _rings
-
     points, offset = _sphere_pair(0.02)
     rings = lmm.build_rings(points)
     assert rings.n_components == 1 and rings.closed
@@ -187,14 +185,12 @@ def test_touching_spheres_both_outward(monkeypatch):
     assert float(lmm.volume(points, rings)) == pytest.approx(8 * np.pi / 3, rel=0.01)
     # Without that pass: the propagation had settled one sphere inward, the votes turned it
     # (and say so), and some rings at the contact still disagree.
-    monkeypatch.setattr(_rings, "_FACING_RINGS", -2.0)  # no cosine is below: no rebuild
-    first = lmm.build_rings(points)
+    first = lmm.build_rings(points, separate_gaps=False)
     turned = (np.asarray(first.repairs) & lmm.REPAIR_RAY_PARITY) != 0
     assert max(turned[:3000].sum(), turned[3000:].sum()) > 2900 and turned.sum() < 3100
     inward = _inward(points, first, offset)
     assert inward[:3000].sum() <= 40 and inward[3000:].sum() <= 40
     assert first.stats()["orientation_conflicts"] > 0
-    monkeypatch.undo()
     # The rays run along the coordinate axes, but the outcome does not depend on the pose.
     q, _ = np.linalg.qr(np.random.default_rng(5).normal(size=(3, 3)))
     moved = 3.0 * points @ q.T + np.array([1e3, -5.0, 7.0])
@@ -202,12 +198,10 @@ def test_touching_spheres_both_outward(monkeypatch):
     assert volume == pytest.approx(27 * 8 * np.pi / 3, rel=0.01)
 
 
-def test_facing_rings_separate_a_narrow_gap(monkeypatch):
+def test_facing_rings_separate_a_narrow_gap():
     """Two unit spheres 0.1 apart (about two thirds of the spacing of their 3000 points
     each): the first rings bridge the gap, the rebuild without points whose ring normals face
     away separates the spheres, and the spectrum is that of two unit spheres."""
-    from lmm_jax import _rings
-
     points, _ = _sphere_pair(0.1)
     rings = lmm.build_rings(points)
     assert rings.n_components == 2 and rings.stats()["facing"] > 0
@@ -215,8 +209,7 @@ def test_facing_rings_separate_a_narrow_gap(monkeypatch):
         values = np.asarray(lmm.eigs(points, rings, 8)[0])
     np.testing.assert_allclose(values[:2], 0.0, atol=1e-9)
     np.testing.assert_allclose(values[2:], 2.0, rtol=0.01)
-    monkeypatch.setattr(_rings, "_FACING_RINGS", -2.0)
-    bridged = lmm.build_rings(points)
+    bridged = lmm.build_rings(points, separate_gaps=False)
     assert bridged.n_components == 1
     assert float(lmm.eigs(points, bridged, 2)[0][1]) > 0.05  # a spurious low mode
 

@@ -35,11 +35,12 @@ a new neighbour can change it (its image lies beyond the ring), with the earlier
 that neighbour's direction, so the result is the ring of all ``k_max`` neighbours at once. Points
 that stay open are the boundary.
 
-Thin parts and narrow gaps (R^3). Where two faces of the surface come closer than the sampling
-(touching feet, an arm against the body), first rings join them. After the rings are oriented,
-the two faces' ring normals face each other across the gap; a ring that reaches a point whose
-oriented ring normal faces more than 90 degrees away from its own is rebuilt once, in the plane
-of its own ring normal and without such points, and the rings are oriented again.
+Narrow gaps (R^3). Where two faces of the surface come closer than the sampling (touching
+feet, an arm against the body), first rings join them. After the rings are oriented, the two
+faces' ring normals face each other across the gap; a ring that reaches a point whose oriented
+ring normal is more than 90 degrees from its own, and that faces it across the outside, is
+rebuilt once, in the plane of its own ring normal and without such points, and the rings are
+oriented again.
 """
 
 from __future__ import annotations
@@ -102,13 +103,15 @@ _BLOCK = 8192
 # against FEM: 2.5% mean at -0.3, 1.7% at -0.6, 2.1% at -0.8; 2.7% with no filter).
 _FACING = -0.6
 # Without given normals, the oriented ring normals of a first pass stand in for them (R^3):
-# a ring that reaches a point whose ring normal faces more than 90 degrees away is rebuilt in
-# the plane of its own ring normal without such points, and the new ring is kept unless it
-# grows beyond _FACING_GROWTH times the old one's area (it then lost genuine neighbours at a
-# crease, where ring normals turn that far too). Chosen on cheburashka from points alone
-# (eigenvalues 1..30 against FEM on its mesh, area): no rebuild 5.2%, +0.92%; cosine -0.6:
-# 5.0%, +1.38%; 0: 2.1%, +1.50%; 0 with the growth limit 1.5: 2.25%, +0.20% (1.2: 2.6%,
-# +0.04%; -0.3 and 1.2: 3.8%, +0.40%). Spot: 0.16% -> 0.14%, 6 rings rebuilt.
+# a ring that reaches a point whose ring normal faces more than 90 degrees away, and that lies
+# on the outer side of it as it lies on the outer side of that point (the two face each other
+# across a gap, rather than back to back across a thin part), is rebuilt in the plane of its
+# own ring normal without such points. The new ring is kept unless it grows beyond
+# _FACING_GROWTH times the old one's area (it then lost genuine neighbours at a crease).
+# Measured on cheburashka from points alone (eigenvalues 1..30 against FEM on its mesh, area,
+# distance error from one source against exact geodesics): no pass 5.2%, +0.92%, 1.19%; this
+# rule 3.4%, +0.73%, 1.40%. Without the side test: 2.25%, +0.20%, but 2.25% distance error
+# and, on a 0.05-thin ellipsoid, genuine rim neighbours dropped (area -0.04% -> -1.11%).
 _FACING_RINGS = 0.0
 _FACING_GROWTH = 1.5
 # Ray hits closer than this (in ring edges) along the ray are one crossing of the surface;
@@ -859,23 +862,49 @@ def _compact(a: np.ndarray) -> np.ndarray:
     return a[:, : max(int((a >= 0).sum(axis=1).max()), 1)]
 
 
+def _facing(pts, unit, i, j, cos_min, exterior):
+    """Whether the points ``j`` face away from the points ``i`` (index arrays that broadcast):
+    their unit normals ``unit`` make a cosine below ``cos_min`` and, with ``exterior``, each
+    lies on the outer side of the other. Two faces of a narrow gap face each other across the
+    outside; the two faces of a thin part, back to back, have its inside between them, and
+    there the rings are left as they are."""
+    ui, uj = unit[i], unit[j]
+    away = np.einsum("...d,...d->...", ui, uj) < cos_min
+    if exterior:
+        diff = pts[j] - pts[i]
+        away &= np.einsum("...d,...d->...", ui, diff) > 0
+        away &= np.einsum("...d,...d->...", uj, diff) < 0
+    return away
+
+
 def _adaptive_rings(
-    pts, frames, tree, dist, idx, todo, k0, k_max, priority, verbose, facing=None, cos_min=_FACING
+    pts,
+    frames,
+    tree,
+    dist,
+    idx,
+    todo,
+    k0,
+    k_max,
+    priority,
+    verbose,
+    facing=None,
+    cos_min=_FACING,
+    exterior=False,
 ):
     """Rings of the points ``todo`` with adaptive K (see the module docstring).
 
     Starts from the ``k0`` nearest neighbours in ``idx`` and doubles K where a ring is not
-    certain, up to ``k_max``. With unit normals ``facing``, candidates whose normal makes a
-    cosine below ``cos_min`` with the centre's are left out. Returns per-row arrays for
-    ``todo``: ring vertices (padded with -1), count, open, tie, certified, on-normal and the
-    K used.
+    certain, up to ``k_max``. With unit normals ``facing``, candidates that face away from the
+    centre (see :func:`_facing`) are left out. Returns per-row arrays for ``todo``: ring
+    vertices (padded with -1), count, open, tie, certified, on-normal and the K used.
     """
 
     def drop_facing(centres, cand):
         if facing is None:
             return cand
-        cos = np.einsum("md,mkd->mk", facing[centres], facing[np.maximum(cand, 0)])
-        return np.where(cos < cos_min, -1, cand)
+        away = _facing(pts, facing, centres[:, None], np.maximum(cand, 0), cos_min, exterior)
+        return np.where(away, -1, cand)
 
     m_rows = todo.size
     verts = np.full((m_rows, k0), -1, np.int64)
@@ -1139,14 +1168,17 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
         normal
         * (np.where(flip, -1.0, 1.0) / np.maximum(np.linalg.norm(normal, axis=1), 1e-300))[:, None]
     )
-    # Coordinate by coordinate: three gathers of contiguous columns (4x faster at 1M points).
+    # Coordinate by coordinate: three gathers of contiguous columns (4x faster at 1M points),
+    # and the full test only where the normals turn that far.
     cols, nbr = np.ascontiguousarray(unit.T), np.maximum(verts, 0)
     cos = sum(c[:, None] * c[nbr] for c in cols)
-    redo = np.flatnonzero(((cos < _FACING_RINGS) & (verts >= 0)).any(axis=1))
+    row, col = np.nonzero((cos < _FACING_RINGS) & (verts >= 0))
+    away = _facing(pts, unit, row, nbr[row, col], _FACING_RINGS, exterior=True)
+    redo = np.unique(row[away])
     if redo.size == 0:
         return redo
     frames[redo] = _normal_frames(unit[redo])
-    out = rebuild(redo, unit, _FACING_RINGS)
+    out = rebuild(redo, unit, _FACING_RINGS, exterior=True)
     new_tris, new_mask, _ = _triangles_from_rings(out[0], out[1], out[2])
     new_tris[:, :, 0] = redo[:, None]  # the centres: the rows of ``out`` are ``redo``
     old_area = np.linalg.norm(_triangle_normals(pts, tris[redo], mask[redo]), axis=2).sum(1)
@@ -1185,14 +1217,11 @@ def build_rings(
             the planes only. A ring that stays open in the given plane is retried in the PCA
             plane (``REPAIR_PCA_FRAME``).
         separate_gaps: without ``normals`` in R^3, rebuild once the rings that reach a point
-            whose oriented ring normal faces more than 90 degrees away (the other face across
-            a gap thinner than the sampling; see the module docstring). Measured: cheburashka's
-            area error 0.92% -> 0.20% and eigenvalues 1..30 5.2% -> 2.25% against FEM on its
-            mesh; two unit spheres 0.1 apart come apart (two components). But on a closed part
-            thinner than the sampling whose rim is sharper than the spacing (a 0.05-thin
-            ellipsoid, 8000 points) it also drops genuine rim neighbours: area -0.04% ->
-            -1.11%, volume (``allow_open=True``) -0.99% -> -4.85%. There give normals, or pass
-            ``False``.
+            whose oriented ring normal is more than 90 degrees from theirs and that faces them
+            across the outside (the other face of a gap thinner than the sampling; see the
+            module docstring). Measured on cheburashka: eigenvalues 1..30 within 3.4% of FEM
+            on its mesh instead of 5.2%; the spurious low mode of two unit spheres 0.1 apart
+            0.048 instead of 0.115. ``False`` skips it.
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
@@ -1252,9 +1281,9 @@ def build_rings(
         given = _validate.host_normals(normals, pts.shape)[order]
         frames = _normal_frames(given)
 
-    def rebuild(todo, facing=None, cos_min=_FACING):
+    def rebuild(todo, facing=None, cos_min=_FACING, exterior=False):
         return _adaptive_rings(
-            pts, frames, tree, dist, idx, todo, k0, k_max, order, verbose, facing, cos_min
+            pts, frames, tree, dist, idx, todo, k0, k_max, order, verbose, facing, cos_min, exterior
         )
 
     ring = list(rebuild(np.arange(n_pts)))

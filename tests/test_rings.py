@@ -178,19 +178,18 @@ def test_touching_spheres_both_outward():
     assert rings.n_components == 1 and rings.closed
     inward = _inward(points, rings, offset)
     assert inward[:3000].sum() <= 40 and inward[3000:].sum() <= 40
-    # The second pass rebuilt the rings at the contact without the facing points, after which
-    # every ring agrees with its neighbours.
-    stats = rings.stats()
-    assert 10 < stats["facing"] < 300 and stats["orientation_conflicts"] == 0
     assert float(lmm.volume(points, rings)) == pytest.approx(8 * np.pi / 3, rel=0.01)
-    # Without that pass: the propagation had settled one sphere inward, the votes turned it
-    # (and say so), and some rings at the contact still disagree.
-    first = lmm.build_rings(points, separate_gaps=False)
-    turned = (np.asarray(first.repairs) & lmm.REPAIR_RAY_PARITY) != 0
+    # The propagation had settled one sphere inward: the votes turned it (and say so).
+    turned = (np.asarray(rings.repairs) & lmm.REPAIR_RAY_PARITY) != 0
     assert max(turned[:3000].sum(), turned[3000:].sum()) > 2900 and turned.sum() < 3100
+    # The second pass rebuilt rings at the contact without the facing points, and fewer
+    # rings disagree than without it.
+    first = lmm.build_rings(points, separate_gaps=False)
+    assert rings.stats()["facing"] > 10 and first.stats()["facing"] == 0
+    conflicts = rings.stats()["orientation_conflicts"]
+    assert conflicts < first.stats()["orientation_conflicts"]
     inward = _inward(points, first, offset)
     assert inward[:3000].sum() <= 40 and inward[3000:].sum() <= 40
-    assert first.stats()["orientation_conflicts"] > 0
     # The rays run along the coordinate axes, but the outcome does not depend on the pose.
     q, _ = np.linalg.qr(np.random.default_rng(5).normal(size=(3, 3)))
     moved = 3.0 * points @ q.T + np.array([1e3, -5.0, 7.0])
@@ -198,20 +197,32 @@ def test_touching_spheres_both_outward():
     assert volume == pytest.approx(27 * 8 * np.pi / 3, rel=0.01)
 
 
-def test_facing_rings_separate_a_narrow_gap():
-    """Two unit spheres 0.1 apart (about two thirds of the spacing of their 3000 points
-    each): the first rings bridge the gap, the rebuild without points whose ring normals face
-    away separates the spheres, and the spectrum is that of two unit spheres."""
+def test_facing_rings_weaken_a_bridge_across_a_narrow_gap():
+    """Two unit spheres 0.1 apart (about two thirds of the spacing of their 3000 points each):
+    the first rings bridge the gap and give a spurious low mode; rebuilding the rings that
+    reach a point facing them across the outside halves it, and the rest of the spectrum is
+    that of two unit spheres."""
     points, _ = _sphere_pair(0.1)
-    rings = lmm.build_rings(points)
-    assert rings.n_components == 2 and rings.stats()["facing"] > 0
-    with pytest.warns(UserWarning, match="2 connected components"):
-        values = np.asarray(lmm.eigs(points, rings, 8)[0])
-    np.testing.assert_allclose(values[:2], 0.0, atol=1e-9)
-    np.testing.assert_allclose(values[2:], 2.0, rtol=0.01)
     bridged = lmm.build_rings(points, separate_gaps=False)
     assert bridged.n_components == 1
-    assert float(lmm.eigs(points, bridged, 2)[0][1]) > 0.05  # a spurious low mode
+    spurious = float(lmm.eigs(points, bridged, 2)[0][1])
+    assert spurious > 0.08  # measured 0.115
+    rings = lmm.build_rings(points)
+    assert rings.stats()["facing"] > 0
+    values = np.asarray(lmm.eigs(points, rings, 8)[0])
+    assert values[1] < 0.5 * spurious  # measured 0.048
+    np.testing.assert_allclose(values[2:7], 2.0, rtol=0.01)  # the bridge perturbs the sixth
+
+
+def test_facing_rings_leave_a_thin_part_alone():
+    """A 0.05-thin ellipsoid: its two faces are back to back, not across a gap, so the pass
+    leaves its rings as they are (it used to drop genuine rim neighbours: area -1.1%)."""
+    axes = (1.0, 0.7, 0.05)
+    points = lmm.random_ellipsoid(3000, axes=axes, seed=3)
+    rings = lmm.build_rings(points)
+    plain = lmm.build_rings(points, separate_gaps=False)
+    area, plain_area = float(lmm.area(points, rings)), float(lmm.area(points, plain))
+    assert abs(area / plain_area - 1) < 2e-3
 
 
 def test_closed_form_pca_matches_eigh():

@@ -190,8 +190,8 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
     three vertices, it equals eq. 24 and the mesh's FEM matrix; where rings disagree it keeps
     the balance of every triangle that eq. 24 loses: on 2000 i.i.d. points in the unit square
     (no points on its edges) the first Neumann eigenvalues come within 1.3-4.2% against
-    10-45% with ``"average"``, and cheburashka's eigenvalues 1..30 within 2.25% (points only)
-    and 1.90% (mesh normals given) of linear FEM on its mesh, against 5.83% and 3.00%
+    10-45% with ``"average"``, and cheburashka's eigenvalues 1..30 within 3.44% (points only)
+    and 1.90% (mesh normals given) of linear FEM on its mesh, against 5.92% and 3.00%
     (``benchmarks/spectrum.py``).
 
     Args:
@@ -206,8 +206,8 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
     """
     if symmetrize not in SYMMETRIZE:
         raise ValueError(
-            "symmetrize must be 'select' (eq. 25), 'average' or 'average-raw' (eq. 24) or "
-            f"'elements', got {symmetrize!r}"
+            "symmetrize must be 'select' (eq. 25), 'average', 'average-raw' (eq. 24) or "
+            f"'elements' (ring triangles as linear elements), got {symmetrize!r}"
         )
     return _stiffness(_validate.kernel_points(points, rings), rings, symmetrize)
 

@@ -1160,14 +1160,12 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
 
     ``verts``, ``tris``, ``mask``, ``normal`` and ``flip`` are the assembled first pass (ring
     normals from :func:`_ring_normals`, orientation from :func:`_orient_rings`). Without given
-    normals this is what tells the far face of a thin part or a narrow gap: there the first
-    rings join both faces, but orientation (with the ray votes) still turns most ring
-    normals outward on each face, so across the gap they face each other.
+    normals this is what tells the other face of a narrow gap: there the first rings join
+    both faces, but orientation (with the ray votes) still turns most ring normals outward on
+    each face, so across the gap they face each other.
     """
-    unit = (
-        normal
-        * (np.where(flip, -1.0, 1.0) / np.maximum(np.linalg.norm(normal, axis=1), 1e-300))[:, None]
-    )
+    sign = np.where(flip, -1.0, 1.0) / np.maximum(np.linalg.norm(normal, axis=1), 1e-300)
+    unit = normal * sign[:, None]
     # Coordinate by coordinate: three gathers of contiguous columns (4x faster at 1M points),
     # and the full test only where the normals turn that far.
     cols, nbr = np.ascontiguousarray(unit.T), np.maximum(verts, 0)

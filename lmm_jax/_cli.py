@@ -197,7 +197,7 @@ def _build(
             f"for this cloud of N = {n_pts} points"
         )
     with progress.step("building rings" + (f" with K = {k}" if k else " (adaptive K)")) as step:
-        rings = lmm.build_rings(points, k, normals=normals)
+        rings = lmm.build_rings(points, k, normals=normals, separate_gaps=args.gap_pass)
         stats = rings.stats()
         step["note"] = f"K {stats['k_min']}..{stats['k_max']}, {stats['boundary']} open"
     return rings
@@ -535,6 +535,14 @@ def _parser() -> argparse.ArgumentParser:
         help="use exactly K nearest neighbours per point to build the rings (the paper's fixed "
         "K, 3 <= K < N); default: adaptive, from 12 doubling where a ring is open or not "
         "certain, up to 96",
+    )
+    group.add_argument(
+        "--gap-pass",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="without --normals, in R^3: rebuild the rings that reach a point facing them "
+        "across the outside (the other face of a gap thinner than the sampling, e.g. touching "
+        "feet); --no-gap-pass keeps the first rings (see build_rings(separate_gaps=...))",
     )
     group.add_argument(
         "--x64",

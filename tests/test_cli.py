@@ -172,6 +172,19 @@ def test_info_fixed_k_float32_and_columns(sphere, tmp_path, capsys):
     assert code == 2 and "--columns 6 is out of range" in err
 
 
+def test_info_gap_pass_can_be_turned_off(tmp_path, capsys):
+    # Two unit spheres 0.1 apart: the gap pass rebuilds the rings that bridge them.
+    pair = np.concatenate([lmm.random_sphere(3000, seed=1), lmm.random_sphere(3000, seed=2)])
+    pair[3000:, 0] += 2.1
+    np.save(tmp_path / "pair.npy", pair)
+    facing = {}
+    for flag in ("--gap-pass", "--no-gap-pass"):
+        code, out, err = run(capsys, "info", tmp_path / "pair.npy", flag)
+        assert code == 0, err
+        facing[flag] = int(re.search(r"facing=(\d+)", out).group(1))
+    assert facing["--gap-pass"] > 0 and facing["--no-gap-pass"] == 0
+
+
 def test_info_with_normals_from_the_file(sphere, tmp_path, capsys):
     points, _, area, _ = sphere
     np.savetxt(tmp_path / "oriented.xyz", np.hstack([points, -2.0 * points]))
@@ -315,7 +328,8 @@ def test_help_explains_every_option(capsys):
     assert all(name in top for name in ("demo", "info", "spectrum", "distance"))
     assert main(["spectrum", "--help"]) == 0
     text = capsys.readouterr().out
-    options = "--count --out --plot --neighbors --x64 --no-x64 --quiet --columns --mass"
+    options = "--count --out --plot --neighbors --gap-pass --no-gap-pass --x64 --no-x64 --quiet"
+    options += " --columns --mass"
     for option in options.split() + ["--symmetrize", "--method", ".ply", "lmm-jax[io]"]:
         assert option in text, option
     assert main(["distance", "--help"]) == 0

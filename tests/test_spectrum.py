@@ -322,11 +322,11 @@ def test_stiffness_at_an_unsampled_boundary():
         return scipy.linalg.eigh(s, m, eigvals_only=True, subset_by_index=[0, count - 1])
 
     exact = np.pi**2 * np.sort([a * a + b * b for a in range(4) for b in range(4)])[:10]
-    for symmetrize in ("average", "elements"):
-        low = lowest(symmetrize, 10)
-        assert low[0] >= -1e-8 * low[1], symmetrize
-    assert np.abs(low[1:] / exact[1:] - 1).max() < 0.05
-    assert np.abs(lowest("average", 10)[1:] / exact[1:] - 1).max() > 0.1
+    low = {symmetrize: lowest(symmetrize, 10) for symmetrize in ("average", "elements")}
+    for values in low.values():
+        assert values[0] >= -1e-8 * values[1]
+    assert np.abs(low["elements"][1:] / exact[1:] - 1).max() < 0.05
+    assert np.abs(low["average"][1:] / exact[1:] - 1).max() > 0.1
     assert lowest("average-raw", 1)[0] < -1e3
     sparse, _ = lmm.eigs(points, rings, 4, method="sparse")
     lobpcg, _ = lmm.eigs(points, rings, 4, method="jax-lobpcg")

@@ -221,11 +221,11 @@ def _stiffness(points: jax.Array, rings: Rings, symmetrize: str) -> RingMatrix:
     if symmetrize == "elements":
         # A third of each ring triangle's P1 element matrix: the edges at i as above, the
         # edge (j, k) opposite i with the angle at i. Each contribution is added in one
-        # direction only, so the matrix is that plus its transpose.
+        # direction only, so the matrix is a third of that plus its transpose.
         n, width = rings.neighbors.shape
         flat = rings.opposite.reshape(-1)
         a = a.reshape(-1).at[flat].add(-0.5 * q.cot(0).reshape(-1)).reshape(n, width)
-        off = (a + a.reshape(-1)[rings.twin]) / 3.0
+        off = symmetrize_pattern(a, rings) * (2.0 / 3.0)  # (a + a^T) / 3
     elif symmetrize.startswith("average"):
         off = symmetrize_pattern(a, rings)
         if symmetrize == "average":  # see the docstring

@@ -877,6 +877,19 @@ def _facing(pts, unit, i, j, cos_min, exterior):
     return away
 
 
+def _facing_rows(pts, unit, verts, cos_min, exterior):
+    """The rows of the ring vertex lists ``verts`` ``(M, R)`` (padded with -1) that have a
+    vertex facing away from the row's point (see :func:`_facing`)."""
+    # Coordinate by coordinate: three gathers of contiguous columns (4x faster at 1M points),
+    # and the side test only where the normals turn that far.
+    cols, nbr = np.ascontiguousarray(unit.T), np.maximum(verts, 0)
+    cos = sum(c[:, None] * c[nbr] for c in cols)
+    row, col = np.nonzero((cos < cos_min) & (verts >= 0))
+    if exterior:
+        row = row[_facing(pts, unit, row, nbr[row, col], cos_min, exterior)]
+    return np.unique(row)
+
+
 def _adaptive_rings(
     pts,
     frames,
@@ -1146,8 +1159,7 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     if np.any(np.minimum(flipped, 1 - flipped) > 0.01):
         return retried
     unit = given / np.linalg.norm(given, axis=1, keepdims=True)
-    cos = np.einsum("md,mkd->mk", unit, unit[np.maximum(ring[0], 0)])
-    redo = np.flatnonzero(((cos < _FACING) & (ring[0] >= 0)).any(axis=1))
+    redo = _facing_rows(pts, unit, ring[0], _FACING, exterior=False)
     if redo.size:
         out = rebuild(redo, unit)
         retried[_replace_rows(ring, redo, out, ~out[2] | ring[2][redo])] |= REPAIR_FACING
@@ -1166,13 +1178,7 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
     """
     sign = np.where(flip, -1.0, 1.0) / np.maximum(np.linalg.norm(normal, axis=1), 1e-300)
     unit = normal * sign[:, None]
-    # Coordinate by coordinate: three gathers of contiguous columns (4x faster at 1M points),
-    # and the full test only where the normals turn that far.
-    cols, nbr = np.ascontiguousarray(unit.T), np.maximum(verts, 0)
-    cos = sum(c[:, None] * c[nbr] for c in cols)
-    row, col = np.nonzero((cos < _FACING_RINGS) & (verts >= 0))
-    away = _facing(pts, unit, row, nbr[row, col], _FACING_RINGS, exterior=True)
-    redo = np.unique(row[away])
+    redo = _facing_rows(pts, unit, verts, _FACING_RINGS, exterior=True)
     if redo.size == 0:
         return redo
     frames[redo] = _normal_frames(unit[redo])

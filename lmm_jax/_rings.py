@@ -39,8 +39,8 @@ Narrow gaps (R^3). Where two faces of the surface come closer than the sampling 
 feet, an arm against the body), first rings join them. After the rings are oriented, the two
 faces' ring normals face each other across the gap; a ring that reaches a point whose oriented
 ring normal is more than 90 degrees from its own, and that faces it across the outside, is
-rebuilt once, in the plane of its own ring normal and without such points, and the rings are
-oriented again.
+rebuilt in the plane of its own ring normal and without such points, and the rings are
+oriented again; this repeats until no ring changes.
 """
 
 from __future__ import annotations
@@ -112,8 +112,13 @@ _FACING = -0.6
 # distance error from one source against exact geodesics): no pass 5.2%, +0.92%, 1.19%; this
 # rule 3.4%, +0.73%, 1.40%. Without the side test: 2.25%, +0.20%, but 2.25% distance error
 # and, on a 0.05-thin ellipsoid, genuine rim neighbours dropped (area -0.04% -> -1.11%).
+# The pass is repeated with the new ring normals until no ring changes, at most
+# _FACING_ROUNDS times: rings left bridging a gap after one round face each other once their
+# neighbours are rebuilt. On cheburashka 156, 46, 4, 0 rings change, and the eigenvalues come
+# to 2.8% (2.5-3.1% over 8 random rotations, against 3.3-3.9% after one round).
 _FACING_RINGS = 0.0
 _FACING_GROWTH = 1.5
+_FACING_ROUNDS = 4
 # Ray hits closer than this (in ring edges) along the ray are one crossing of the surface;
 # measured on two spheres 0.15-0.6 spacings apart (rings left inward: 3-43 at 0.05 against 36-87
 # counting a third of the hits, 3000 points each).
@@ -1188,6 +1193,10 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
     old_area = np.linalg.norm(_triangle_normals(pts, tris[redo], mask[redo]), axis=2).sum(1)
     new_area = np.linalg.norm(_triangle_normals(pts, new_tris, new_mask), axis=2).sum(1)
     keep = (~out[2] | ring[2][redo]) & (new_area <= _FACING_GROWTH * old_area)
+    # Only the rings that change: a later round then stops where the last one left off.
+    width = max(out[0].shape[1], ring[0].shape[1])
+    pad = lambda v: np.pad(v, ((0, 0), (0, width - v.shape[1])), constant_values=-1)  # noqa: E731
+    keep &= (pad(out[0]) != pad(ring[0][redo])).any(axis=1)
     return _replace_rows(ring, redo, out, keep)
 
 
@@ -1220,12 +1229,13 @@ def build_rings(
             a narrow gap out of the rings (``REPAIR_FACING``); with arbitrary signs they give
             the planes only. A ring that stays open in the given plane is retried in the PCA
             plane (``REPAIR_PCA_FRAME``).
-        separate_gaps: without ``normals`` in R^3, rebuild once the rings that reach a point
+        separate_gaps: without ``normals`` in R^3, rebuild the rings that reach a point
             whose oriented ring normal is more than 90 degrees from theirs and that faces them
             across the outside (the other face of a gap thinner than the sampling; see the
-            module docstring). Measured on cheburashka: eigenvalues 1..30 within 3.4% of FEM
-            on its mesh instead of 5.2%; the spurious low mode of two unit spheres 0.1 apart
-            0.048 instead of 0.115. ``False`` skips it.
+            module docstring), and repeat with the new rings until none changes (at most 4
+            rounds). Measured on cheburashka: eigenvalues 1..30 within 2.8% of FEM on its mesh
+            instead of 5.2%; the spurious low mode of two unit spheres 0.1 apart 0.048 instead
+            of 0.115. ``False`` skips it.
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
@@ -1322,13 +1332,16 @@ def build_rings(
 
     verts, tris, mask, positions, normal, flip, conflict, voted, pattern = assemble()
     if dim == 3 and normals is None and separate_gaps:
-        rebuilt = _separate_facing(pts, frames, ring, verts, tris, mask, normal, flip, rebuild)
-        if rebuilt.size:
+        # The rebuilt rings can agree on a consistent orientation that has a part inside out
+        # (two faces bridged by the rings left): where the first pass needed the ray votes,
+        # the later ones take them too.
+        vote = bool(conflict.any())
+        for _ in range(_FACING_ROUNDS):
+            rebuilt = _separate_facing(pts, frames, ring, verts, tris, mask, normal, flip, rebuild)
+            if rebuilt.size == 0:
+                break
             retried[rebuilt] |= REPAIR_FACING
-            # The rebuilt rings can agree on a consistent orientation that has a part inside
-            # out (two faces bridged by the rings left): where the first pass needed the ray
-            # votes, the second one takes them too.
-            again = assemble(always_vote=bool(conflict.any()))
+            again = assemble(always_vote=vote)
             verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
     neighbors, nmask, twin, in_ring, vert_slot, opposite = pattern

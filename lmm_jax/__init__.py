@@ -23,6 +23,7 @@ from ._operators import divergence, gradient, laplacian
 from ._pde import heat, poisson
 from ._rings import (
     REPAIR_FACING,
+    REPAIR_NEIGHBOR_FRAME,
     REPAIR_ON_NORMAL,
     REPAIR_ORIENTATION,
     REPAIR_PCA_FRAME,
@@ -46,6 +47,7 @@ __all__ = [
     "REPAIR_PCA_FRAME",
     "REPAIR_FACING",
     "REPAIR_RAY_PARITY",
+    "REPAIR_NEIGHBOR_FRAME",
     "TriangleGeometry",
     "triangle_geometry",
     "gradient",

@@ -347,6 +347,7 @@ def _info(args: argparse.Namespace, progress: _Progress) -> int:
         ("pca_frame", lmm.REPAIR_PCA_FRAME),
         ("facing", lmm.REPAIR_FACING),
         ("ray_parity", lmm.REPAIR_RAY_PARITY),
+        ("neighbor_frame", lmm.REPAIR_NEIGHBOR_FRAME),
     ]
     _row(
         "repairs",
@@ -611,8 +612,9 @@ def _parser() -> argparse.ArgumentParser:
         "surface; on_normal: a neighbour on the normal line was left out; ray_parity: the "
         "ring's side was decided by ray parity against its neighbours, where rings cross a "
         "thin gap; facing: neighbours whose normals (given, or the rings' own) face away were "
-        "left out; with --normals, pca_frame: the ring closed only in the PCA plane), open "
-        "rings, "
+        "left out; with --normals, pca_frame: the ring closed only in the PCA plane; without, "
+        "neighbor_frame: a ring open or not certain in the PCA plane was rebuilt in the plane "
+        "of its neighbours' ring normals), open rings, "
         "connected components, the area, and the volume when the surface is closed and in R^3."
         "\n\n" + _FORMATS_HELP,
     )

@@ -41,6 +41,12 @@ faces' ring normals face each other across the gap; a ring that reaches a point 
 ring normal is more than 90 degrees from its own, and that faces it across the outside, is
 rebuilt in the plane of its own ring normal and without such points, and the rings are
 oriented again; this repeats until no ring changes.
+
+Sharp features (R^3). Where a feature is sharper than the sampling (an ear's rim, a fingertip),
+the PCA plane can be far from the surface, and the ring opens or takes long triangles that no K
+certifies. Once the rings are oriented, such rings are rebuilt in the plane of the mean ring
+normal of their closed, certain neighbours, and a ring still open between two closed ones (a
+tip, not a boundary) across the mean direction to its neighbours; each is kept if it closes.
 """
 
 from __future__ import annotations
@@ -68,6 +74,7 @@ __all__ = [
     "REPAIR_PCA_FRAME",
     "REPAIR_FACING",
     "REPAIR_RAY_PARITY",
+    "REPAIR_NEIGHBOR_FRAME",
 ]
 
 # Bits of ``Rings.repairs``.
@@ -78,6 +85,7 @@ REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out o
 REPAIR_PCA_FRAME = 16  # open in the plane of the given normal, closed in the PCA plane
 REPAIR_FACING = 32  # neighbours whose (given or ring) normals face the other way were left out
 REPAIR_RAY_PARITY = 64  # its side was decided by ray parity against its neighbours' propagation
+REPAIR_NEIGHBOR_FRAME = 128  # open or uncertain in its PCA plane, closed in its neighbours' plane
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
@@ -155,7 +163,8 @@ class Rings:
         boundary: ``(N,)`` bool, true where the ring is open (a boundary point).
         repairs: ``(N,)`` uint8 bitmask of what construction had to decide or repair:
             ``REPAIR_TIE``, ``REPAIR_UNCERTIFIED``, ``REPAIR_ORIENTATION``, ``REPAIR_ON_NORMAL``,
-            ``REPAIR_PCA_FRAME``, ``REPAIR_FACING``, ``REPAIR_RAY_PARITY``.
+            ``REPAIR_PCA_FRAME``, ``REPAIR_FACING``, ``REPAIR_RAY_PARITY``,
+            ``REPAIR_NEIGHBOR_FRAME``.
         k: ``(N,)`` int32 neighbours used per point.
         knn: ``(N, k_pca)`` the PCA neighbourhood of each point (for PCA normals).
         n_points, dim: the cloud's shape ``(N, n)``; static under ``jit``.
@@ -248,6 +257,7 @@ class Rings:
             "pca_frame": int(np.count_nonzero(repairs & REPAIR_PCA_FRAME)),
             "facing": int(np.count_nonzero(repairs & REPAIR_FACING)),
             "ray_parity": int(np.count_nonzero(repairs & REPAIR_RAY_PARITY)),
+            "neighbor_frame": int(np.count_nonzero(repairs & REPAIR_NEIGHBOR_FRAME)),
             "one_sided_edges": float(one_sided.sum() / max(ring_edges.sum(), 1)),
         }
 
@@ -1171,6 +1181,13 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     return retried
 
 
+def _oriented_units(normal, flip):
+    """Unit ring normals ``(N, 3)`` of the rings as oriented (``flip``: reversed); zero where
+    a ring has no area."""
+    sign = np.where(flip, -1.0, 1.0) / np.maximum(np.linalg.norm(normal, axis=1), 1e-300)
+    return normal * sign[:, None]
+
+
 def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, rebuild):
     """Rebuild, in place on ``frames`` and ``ring``, the rings that reach a point whose
     oriented ring normal faces away (see ``_FACING_RINGS``); returns the rows replaced.
@@ -1181,8 +1198,7 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
     both faces, but orientation (with the ray votes) still turns most ring normals outward on
     each face, so across the gap they face each other.
     """
-    sign = np.where(flip, -1.0, 1.0) / np.maximum(np.linalg.norm(normal, axis=1), 1e-300)
-    unit = normal * sign[:, None]
+    unit = _oriented_units(normal, flip)
     redo = _facing_rows(pts, unit, verts, _FACING_RINGS, exterior=True)
     if redo.size == 0:
         return redo
@@ -1198,6 +1214,41 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
     pad = lambda v: np.pad(v, ((0, 0), (0, width - v.shape[1])), constant_values=-1)  # noqa: E731
     keep &= (pad(out[0]) != pad(ring[0][redo])).any(axis=1)
     return _replace_rows(ring, redo, out, keep)
+
+
+def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np.ndarray:
+    """Rebuild, in place on ``frames`` and ``ring``, the rings still open or not certain at
+    ``k_max`` in better planes, and keep those that close. Returns the rows replaced.
+
+    A closed surface sampled more coarsely than a sharp feature (the rim of an ear, a
+    fingertip) has a PCA plane far from the surface there (60 degrees and more from the mesh
+    normal at a hundred points of cheburashka): its projected ring opens, or takes long
+    triangles across the feature whose circles no K can certify. The plane of the mean
+    oriented ring normal of the certain, closed neighbours ``near`` ``(N, K)`` is better. A
+    ring that still opens between two closed ones is no boundary either, but a sharp tip: its
+    neighbours ``near`` lie in a cone about their mean direction from it, and surround it
+    across that axis. A genuine boundary stays open in both planes (and the ends of its open
+    rings are open too).
+    """
+    redo = np.flatnonzero(~ring[4])
+    if redo.size == 0:
+        return redo
+    nb = near[redo]
+    mean = np.einsum("mkd,mk->md", _oriented_units(normal, flip)[nb], (ring[4] & ~ring[2])[nb])
+    redo, mean = redo[np.linalg.norm(mean, axis=1) > 0], mean[np.linalg.norm(mean, axis=1) > 0]
+    frames[redo] = _normal_frames(mean)
+    out = rebuild(redo)
+    done = [_replace_rows(ring, redo, out, ~out[2])]
+    tips = redo[out[2]]
+    ends = ring[0][tips, 0], ring[0][tips, np.maximum(ring[1][tips] - 1, 0)]
+    tips = tips[(ring[1][tips] > 0) & ~ring[2][ends[0]] & ~ring[2][ends[1]]]
+    if tips.size:
+        towards = pts[near[tips]] - pts[tips, None]
+        towards /= np.linalg.norm(towards, axis=2, keepdims=True)
+        frames[tips] = _normal_frames(towards.sum(axis=1))
+        out = rebuild(tips)
+        done.append(_replace_rows(ring, tips, out, ~out[2]))
+    return np.concatenate(done)
 
 
 def build_rings(
@@ -1239,7 +1290,12 @@ def build_rings(
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
-        :class:`Rings`, consistently oriented (outward for closed surfaces in R^3). Where rings
+        :class:`Rings`, consistently oriented (outward for closed surfaces in R^3). In R^3
+        without ``normals``, rings open or not certain at ``k_max`` are rebuilt once in the
+        plane of their neighbours' ring normals, or at a tip across the mean direction to its
+        neighbours, and kept if they close (``REPAIR_NEIGHBOR_FRAME``; see the module
+        docstring): on cheburashka no ring stays open, the volume comes within 1.0% of its
+        mesh's and eigenvalues 1..30 within 2.2% of FEM. Where rings
         disagree (e.g. across a gap thinner than the sampling), R^3 rings also vote by ray
         parity for the side that is outside, so a part tied to the rest by such rings does
         not come out inward (``REPAIR_RAY_PARITY`` marks the rings so turned); rings that
@@ -1331,16 +1387,21 @@ def build_rings(
             return verts, tris, mask, positions, normal, flip, conflict, voted, pattern.result()
 
     verts, tris, mask, positions, normal, flip, conflict, voted, pattern = assemble()
-    if dim == 3 and normals is None and separate_gaps:
-        # The rebuilt rings can agree on a consistent orientation that has a part inside out
-        # (two faces bridged by the rings left): where the first pass needed the ray votes,
-        # the later ones take them too.
+    if dim == 3 and normals is None:
+        # Passes that use the oriented ring normals. The rebuilt rings can agree on a
+        # consistent orientation that has a part inside out (two faces bridged by the rings
+        # left): where the first pass needed the ray votes, the later ones take them too.
         vote = bool(conflict.any())
-        for _ in range(_FACING_ROUNDS):
+        for _ in range(_FACING_ROUNDS if separate_gaps else 0):
             rebuilt = _separate_facing(pts, frames, ring, verts, tris, mask, normal, flip, rebuild)
             if rebuilt.size == 0:
                 break
             retried[rebuilt] |= REPAIR_FACING
+            again = assemble(always_vote=vote)
+            verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
+        rebuilt = _retry_uncertain(pts, frames, ring, idx[:, 1 : kp + 1], normal, flip, rebuild)
+        if rebuilt.size:
+            retried[rebuilt] |= REPAIR_NEIGHBOR_FRAME
             again = assemble(always_vote=vote)
             verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
     _, count, is_open, tie, certified, on_normal, k_used = ring

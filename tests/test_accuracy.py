@@ -202,13 +202,16 @@ def _ellipsoid_area(a, b, c):
 
 def test_given_normals_resolve_a_thin_shape():
     # A pancake 0.1 thick sampled at a spacing of about 0.02: near the rim both faces fall in
-    # each neighbourhood, PCA planes tilt and rings open or cross to the far face. The exact
-    # normals give closed rings and the known area and volume.
+    # each neighbourhood, PCA planes tilt and rings open or cross to the far face. From the
+    # points alone, the planes of the neighbours' rings close all but a few of those rings
+    # (115 stayed open before them) and give the area; the exact normals close them all.
     axes = (1.0, 0.7, 0.05)
     points = lmm.random_ellipsoid(8000, axes=axes, seed=3)
     normals = points / np.square(axes)
     area, volume = _ellipsoid_area(*axes), 4 / 3 * np.pi * np.prod(axes)
-    assert lmm.build_rings(points).n_boundary > 50
+    alone = lmm.build_rings(points)
+    assert 0 < alone.n_boundary <= 10
+    assert abs(float(lmm.area(points, alone)) / area - 1) < 2e-3
     rings = lmm.build_rings(points, normals=normals)
     assert rings.closed
     assert abs(float(lmm.area(points, rings)) / area - 1) < 0.01
@@ -226,6 +229,36 @@ def test_given_normals_resolve_a_thin_shape():
     assert planes_only.stats()["facing"] == 0
     assert abs(float(lmm.area(points, planes_only)) / area - 1) < 0.01
     assert abs(float(lmm.volume(points, planes_only)) / volume - 1) < 0.02
+
+
+def _spindle(a, n, seed):
+    """``n`` area-uniform random points on the spindle ``r(z) = a (1 - z^2)``, ``|z| <= 1``,
+    and its two sharp tips; with its exact area and volume."""
+    from scipy.integrate import quad
+
+    rng = np.random.default_rng(seed)
+    z = rng.uniform(-1, 1, 40 * n)
+    weight = a * (1 - z * z) * np.sqrt(1 + (2 * a * z) ** 2)  # dA / (dz dphi)
+    z = z[rng.uniform(0, weight.max(), z.size) < weight][:n]
+    phi, r = rng.uniform(0, 2 * np.pi, z.size), a * (1 - z * z)
+    points = np.vstack([np.c_[r * np.cos(phi), r * np.sin(phi), z], [[0, 0, 1], [0, 0, -1]]])
+    area = 2 * np.pi * quad(lambda t: a * (1 - t * t) * np.sqrt(1 + (2 * a * t) ** 2), -1, 1)[0]
+    return points, area, np.pi * a * a * 16 / 15
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_sharp_tips_close(seed):
+    # At a tip (a cone of half-angle 31 degrees) every neighbour lies on one side of the PCA
+    # plane, and so does the tip's own projection: its ring opened (two or more per cloud,
+    # the volume refused). Between closed rings an open one is no boundary; across its
+    # neighbours' mean direction they surround it.
+    points, area, volume = _spindle(0.3, 2000, seed)
+    rings = lmm.build_rings(points)
+    assert rings.closed
+    assert (np.asarray(rings.repairs)[-2:] & lmm.REPAIR_NEIGHBOR_FRAME).all()
+    # Inscribed at this spacing, the area and volume come out 0.5-0.7% and 1.1-1.2% low.
+    assert abs(float(lmm.area(points, rings)) / area - 1) < 0.01
+    assert abs(float(lmm.volume(points, rings)) / volume - 1) < 0.015
 
 
 def test_given_exact_normals_match_pca_on_a_sphere():

@@ -195,7 +195,8 @@ def test_info_with_normals_from_the_file(sphere, tmp_path, capsys):
     expected = float(lmm.area(points, lmm.build_rings(points, normals=points)))
     assert value(out, "area") == pytest.approx(expected, rel=1e-9)  # printed to 10 digits
     assert value(out, "area") == pytest.approx(area, rel=1e-3)
-    assert "facing=0, ray_parity=0 (points with each flag)" in out  # a sphere has no far face
+    # A sphere has no far face.
+    assert "facing=0, ray_parity=0, neighbor_frame=0 (points with each flag)" in out
     for normals, message in (("3,4,9", "--normals 9 is out of range"), ("3,4", "shape")):
         code, out, err = run(
             capsys, "info", tmp_path / "oriented.xyz", "--columns", "0,1,2", "--normals", normals

@@ -46,7 +46,8 @@ Sharp features (R^3). Where a feature is sharper than the sampling (an ear's rim
 the PCA plane can be far from the surface, and the ring opens or takes long triangles that no K
 certifies. Once the rings are oriented, such rings are rebuilt in the plane of the mean ring
 normal of their closed, certain neighbours, and a ring still open between two closed ones (a
-tip, not a boundary) across the mean direction to its neighbours; each is kept if it closes.
+tip, not a boundary) across the mean direction to its neighbours; each is kept if it closes
+(and, if it was closed, keeps its nearest vertices).
 """
 
 from __future__ import annotations
@@ -1181,6 +1182,12 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     return retried
 
 
+def _padded(*rows):
+    """The ring vertex lists ``rows`` (each ``(M, R_i)``, padded with -1) at one width."""
+    width = max(r.shape[1] for r in rows)
+    return [np.pad(r, ((0, 0), (0, width - r.shape[1])), constant_values=-1) for r in rows]
+
+
 def _oriented_units(normal, flip):
     """Unit ring normals ``(N, 3)`` of the rings as oriented (``flip``: reversed); zero where
     a ring has no area."""
@@ -1210,15 +1217,15 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
     new_area = np.linalg.norm(_triangle_normals(pts, new_tris, new_mask), axis=2).sum(1)
     keep = (~out[2] | ring[2][redo]) & (new_area <= _FACING_GROWTH * old_area)
     # Only the rings that change: a later round then stops where the last one left off.
-    width = max(out[0].shape[1], ring[0].shape[1])
-    pad = lambda v: np.pad(v, ((0, 0), (0, width - v.shape[1])), constant_values=-1)  # noqa: E731
-    keep &= (pad(out[0]) != pad(ring[0][redo])).any(axis=1)
+    old, new = _padded(ring[0][redo], out[0])
+    keep &= (old != new).any(axis=1)
     return _replace_rows(ring, redo, out, keep)
 
 
 def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np.ndarray:
     """Rebuild, in place on ``frames`` and ``ring``, the rings still open or not certain at
-    ``k_max`` in better planes, and keep those that close. Returns the rows replaced.
+    ``k_max`` in better planes, and keep those that close (a closed one only if it keeps its
+    nearest vertices). Returns the rows replaced.
 
     A closed surface sampled more coarsely than a sharp feature (the rim of an ear, a
     fingertip) has a PCA plane far from the surface there (60 degrees and more from the mesh
@@ -1238,8 +1245,15 @@ def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np
     redo, mean = redo[np.linalg.norm(mean, axis=1) > 0], mean[np.linalg.norm(mean, axis=1) > 0]
     frames[redo] = _normal_frames(mean)
     out = rebuild(redo)
-    done = [_replace_rows(ring, redo, out, ~out[2])]
-    tips = redo[out[2]]
+    # A closed ring must keep its vertices nearer than the mean distance to the 6 nearest
+    # points: those are neighbours in any good plane (on cheburashka, rings that lost them
+    # lengthened the paths: mean distance error from vertex 0 3.0% instead of 2.4%).
+    old, new = _padded(ring[0][redo], out[0])
+    lost = (old >= 0) & ~(old[:, :, None] == new[:, None, :]).any(axis=2)
+    spacing = np.linalg.norm(pts[near[redo, :6]] - pts[redo, None], axis=2).mean(axis=1)
+    near_lost = lost & (np.linalg.norm(pts[old] - pts[redo, None], axis=2) < spacing[:, None])
+    done = [_replace_rows(ring, redo, out, ~out[2] & (ring[2][redo] | ~near_lost.any(axis=1)))]
+    tips = redo[out[2] & ring[2][redo]]
     ends = ring[0][tips, 0], ring[0][tips, np.maximum(ring[1][tips] - 1, 0)]
     tips = tips[(ring[1][tips] > 0) & ~ring[2][ends[0]] & ~ring[2][ends[1]]]
     if tips.size:
@@ -1294,8 +1308,8 @@ def build_rings(
         without ``normals``, rings open or not certain at ``k_max`` are rebuilt once in the
         plane of their neighbours' ring normals, or at a tip across the mean direction to its
         neighbours, and kept if they close (``REPAIR_NEIGHBOR_FRAME``; see the module
-        docstring): on cheburashka no ring stays open, the volume comes within 1.0% of its
-        mesh's and eigenvalues 1..30 within 2.2% of FEM. Where rings
+        docstring): on cheburashka no ring stays open, the volume comes within 1.1% of its
+        mesh's and eigenvalues 1..30 within 2.3% of FEM. Where rings
         disagree (e.g. across a gap thinner than the sampling), R^3 rings also vote by ray
         parity for the side that is outside, so a part tied to the rest by such rings does
         not come out inward (``REPAIR_RAY_PARITY`` marks the rings so turned); rings that

@@ -86,7 +86,7 @@ REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out o
 REPAIR_PCA_FRAME = 16  # open in the plane of the given normal, closed in the PCA plane
 REPAIR_FACING = 32  # neighbours whose (given or ring) normals face the other way were left out
 REPAIR_RAY_PARITY = 64  # its side was decided by ray parity against its neighbours' propagation
-REPAIR_NEIGHBOR_FRAME = 128  # open or uncertain in its PCA plane, closed in its neighbours' plane
+REPAIR_NEIGHBOR_FRAME = 128  # open or uncertain in its plane, closed in one from its neighbours
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
@@ -1252,17 +1252,25 @@ def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np
     lost = (old >= 0) & ~(old[:, :, None] == new[:, None, :]).any(axis=2)
     spacing = np.linalg.norm(pts[near[redo, :6]] - pts[redo, None], axis=2).mean(axis=1)
     near_lost = lost & (np.linalg.norm(pts[old] - pts[redo, None], axis=2) < spacing[:, None])
-    done = [_replace_rows(ring, redo, out, ~out[2] & (ring[2][redo] | ~near_lost.any(axis=1)))]
-    tips = redo[out[2] & ring[2][redo]]
-    ends = ring[0][tips, 0], ring[0][tips, np.maximum(ring[1][tips] - 1, 0)]
-    tips = tips[(ring[1][tips] > 0) & ~ring[2][ends[0]] & ~ring[2][ends[1]]]
-    if tips.size:
-        towards = pts[near[tips]] - pts[tips, None]
-        towards /= np.linalg.norm(towards, axis=2, keepdims=True)
-        frames[tips] = _normal_frames(towards.sum(axis=1))
-        out = rebuild(tips)
-        done.append(_replace_rows(ring, tips, out, ~out[2]))
-    return np.concatenate(done)
+    done = _replace_rows(ring, redo, out, ~out[2] & (ring[2][redo] | ~near_lost.any(axis=1)))
+    tips = _close_tips(pts, frames, ring, near, redo[out[2] & ring[2][redo]], rebuild)
+    return np.concatenate([done, tips])
+
+
+def _close_tips(pts, frames, ring: list, near, rows, rebuild) -> np.ndarray:
+    """Rebuild, in place on ``frames`` and ``ring``, the open rings ``rows`` whose two ends
+    are closed rings (a sharp tip, not a boundary) across the mean direction from the point to
+    its neighbours ``near`` ``(N, K)``, which lie in a cone about it; keep those that close.
+    Returns the rows replaced."""
+    ends = ring[0][rows, 0], ring[0][rows, np.maximum(ring[1][rows] - 1, 0)]
+    rows = rows[(ring[1][rows] > 0) & ~ring[2][ends[0]] & ~ring[2][ends[1]]]
+    if rows.size == 0:
+        return rows
+    towards = pts[near[rows]] - pts[rows, None]
+    towards /= np.linalg.norm(towards, axis=2, keepdims=True)
+    frames[rows] = _normal_frames(towards.sum(axis=1))
+    out = rebuild(rows)
+    return _replace_rows(ring, rows, out, ~out[2])
 
 
 def build_rings(
@@ -1293,7 +1301,8 @@ def build_rings(
             consistently oriented (either side), they also keep the far face of a thin part or
             a narrow gap out of the rings (``REPAIR_FACING``); with arbitrary signs they give
             the planes only. A ring that stays open in the given plane is retried in the PCA
-            plane (``REPAIR_PCA_FRAME``).
+            plane (``REPAIR_PCA_FRAME``), and one still open between two closed rings (a
+            tip) across the mean direction to its neighbours (``REPAIR_NEIGHBOR_FRAME``).
         separate_gaps: without ``normals`` in R^3, rebuild the rings that reach a point
             whose oriented ring normal is more than 90 degrees from theirs and that faces them
             across the outside (the other face of a gap thinner than the sampling; see the
@@ -1375,6 +1384,8 @@ def build_rings(
         retried = np.zeros(n_pts, np.uint8)
     else:
         retried = _repair_with_normals(pts, given, frames, idx[:, : kp + 1], ring, rebuild)
+        tips = _close_tips(pts, frames, ring, idx[:, 1 : kp + 1], np.flatnonzero(ring[2]), rebuild)
+        retried[tips] |= REPAIR_NEIGHBOR_FRAME
 
     def assemble(always_vote=False):
         verts = ring[0][:, : max(int(ring[1].max()), 1)]

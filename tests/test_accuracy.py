@@ -247,13 +247,17 @@ def _spindle(a, n, seed):
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_sharp_tips_close(seed):
+@pytest.mark.parametrize("given", [False, True], ids=["points", "normals"])
+def test_sharp_tips_close(seed, given):
     # At a tip (a cone of half-angle 31 degrees) every neighbour lies on one side of the PCA
     # plane, and so does the tip's own projection: its ring opened (two or more per cloud,
-    # the volume refused). Between closed rings an open one is no boundary; across its
-    # neighbours' mean direction they surround it.
+    # the volume refused). So did it in the plane of the surface's normal formula, which at
+    # a tip is one of its cone's normals. Between closed rings an open one is no boundary;
+    # across its neighbours' mean direction they surround it.
     points, area, volume = _spindle(0.3, 2000, seed)
-    rings = lmm.build_rings(points)
+    phi, z = np.arctan2(points[:, 1], points[:, 0]), points[:, 2]
+    normals = np.c_[np.cos(phi), np.sin(phi), 0.6 * z] if given else None  # (cos, sin, -r')
+    rings = lmm.build_rings(points, normals=normals)
     assert rings.closed
     assert (np.asarray(rings.repairs)[-2:] & lmm.REPAIR_NEIGHBOR_FRAME).all()
     # Inscribed at this spacing, the area and volume come out 0.5-0.7% and 1.1-1.2% low.

@@ -1232,17 +1232,15 @@ def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np
     normal at a hundred points of cheburashka): its projected ring opens, or takes long
     triangles across the feature whose circles no K can certify. The plane of the mean
     oriented ring normal of the certain, closed neighbours ``near`` ``(N, K)`` is better. A
-    ring that still opens between two closed ones is no boundary either, but a sharp tip: its
-    neighbours ``near`` lie in a cone about their mean direction from it, and surround it
-    across that axis. A genuine boundary stays open in both planes (and the ends of its open
-    rings are open too).
+    ring still open there goes to :func:`_close_tips`. A genuine boundary stays open in both.
     """
     redo = np.flatnonzero(~ring[4])
-    if redo.size == 0:
-        return redo
     nb = near[redo]
     mean = np.einsum("mkd,mk->md", _oriented_units(normal, flip)[nb], (ring[4] & ~ring[2])[nb])
-    redo, mean = redo[np.linalg.norm(mean, axis=1) > 0], mean[np.linalg.norm(mean, axis=1) > 0]
+    ok = np.linalg.norm(mean, axis=1) > 0
+    redo, mean = redo[ok], mean[ok]
+    if redo.size == 0:
+        return redo
     frames[redo] = _normal_frames(mean)
     out = rebuild(redo)
     # A closed ring must keep its vertices nearer than the mean distance to the 6 nearest
@@ -1259,16 +1257,22 @@ def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np
 
 def _close_tips(pts, frames, ring: list, near, rows, rebuild) -> np.ndarray:
     """Rebuild, in place on ``frames`` and ``ring``, the open rings ``rows`` whose two ends
-    are closed rings (a sharp tip, not a boundary) across the mean direction from the point to
-    its neighbours ``near`` ``(N, K)``, which lie in a cone about it; keep those that close.
-    Returns the rows replaced."""
+    are closed rings across the mean direction from the point to its neighbours ``near``
+    ``(N, K)``; keep those that close. Returns the rows replaced.
+
+    Between closed rings an open one is no boundary (whose open rings have open ends) but a
+    sharp tip: every neighbour lies on one side of any plane near the surface, in a cone about
+    their mean direction, and across that axis they surround the tip.
+    """
     ends = ring[0][rows, 0], ring[0][rows, np.maximum(ring[1][rows] - 1, 0)]
     rows = rows[(ring[1][rows] > 0) & ~ring[2][ends[0]] & ~ring[2][ends[1]]]
+    towards = pts[near[rows]] - pts[rows, None]
+    axis = (towards / np.linalg.norm(towards, axis=2, keepdims=True)).sum(axis=1)
+    ok = np.linalg.norm(axis, axis=1) > 0
+    rows, axis = rows[ok], axis[ok]
     if rows.size == 0:
         return rows
-    towards = pts[near[rows]] - pts[rows, None]
-    towards /= np.linalg.norm(towards, axis=2, keepdims=True)
-    frames[rows] = _normal_frames(towards.sum(axis=1))
+    frames[rows] = _normal_frames(axis)
     out = rebuild(rows)
     return _replace_rows(ring, rows, out, ~out[2])
 
@@ -1380,11 +1384,12 @@ def build_rings(
         )
 
     ring = list(rebuild(np.arange(n_pts)))
+    near = idx[:, 1 : kp + 1]
     if normals is None:
         retried = np.zeros(n_pts, np.uint8)
     else:
         retried = _repair_with_normals(pts, given, frames, idx[:, : kp + 1], ring, rebuild)
-        tips = _close_tips(pts, frames, ring, idx[:, 1 : kp + 1], np.flatnonzero(ring[2]), rebuild)
+        tips = _close_tips(pts, frames, ring, near, np.flatnonzero(ring[2]), rebuild)
         retried[tips] |= REPAIR_NEIGHBOR_FRAME
 
     def assemble(always_vote=False):
@@ -1424,7 +1429,7 @@ def build_rings(
             retried[rebuilt] |= REPAIR_FACING
             again = assemble(always_vote=vote)
             verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
-        rebuilt = _retry_uncertain(pts, frames, ring, idx[:, 1 : kp + 1], normal, flip, rebuild)
+        rebuilt = _retry_uncertain(pts, frames, ring, near, normal, flip, rebuild)
         if rebuilt.size:
             retried[rebuilt] |= REPAIR_NEIGHBOR_FRAME
             again = assemble(always_vote=vote)

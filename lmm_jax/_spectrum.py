@@ -368,11 +368,11 @@ def eigs(
             ``"average-raw"`` (eq. 24) or ``"select"`` (eq. 25); see
             :func:`lmm_jax.stiffness_matrix`. Chosen by measurement: all four agree on the
             paper's grids and on spheres; where rings disagree, ``"elements"`` is the most
-            accurate. Eigenvalues 1..30 on cheburashka against linear FEM on its mesh: 3.44%
-            (points only; 5.92% ``"average"``, 3.58% ``"average-raw"``, 11.1% ``"select"``,
+            accurate. Eigenvalues 1..30 on cheburashka against linear FEM on its mesh: 2.34%
+            (points only; 3.65% ``"average"``, 3.53% ``"average-raw"``, 11.4% ``"select"``,
             which drops the coupling of every edge that only one end point has in its ring)
-            and 1.90% with the mesh's normals given (3.00% ``"average"``); spot 0.15-0.16%
-            with all but ``"select"`` (0.20%).
+            and 1.91% with the mesh's normals given (3.01% ``"average"``); spot 0.14-0.15%
+            with all but ``"select"`` (0.18%).
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
             below zero), ``"jax-dense"`` (a dense generalized ``eigh`` in JAX: no host round
             trip, so it also runs under ``jax.vmap`` and on accelerators; O(N^3), for small

@@ -135,6 +135,22 @@ _SAME_HEIGHT = 0.05
 _VOTE_ROUNDS = 50  # cap of the majority rounds that reconcile ray votes with shared triangles
 
 
+def _rotation(axis, degrees):
+    """The 3x3 rotation about ``axis`` by ``degrees`` (Rodrigues)."""
+    u = np.asarray(axis, float) / np.linalg.norm(axis)
+    k = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    a = np.radians(degrees)
+    return np.eye(3) + np.sin(a) * k + (1 - np.cos(a)) * k @ k
+
+
+# The ray votes look along the axes of these frames: nine directions, at least 34 degrees apart,
+# none more than 45 degrees from any direction. With the coordinate axes alone the votes, and
+# so the rings left inward where rings disagree, depended on how the cloud was turned: over
+# cheburashka as given and 8 random rotations of it, its volume came out 0.40-2.05% low; with
+# these, 0.64-1.04% (eigenvalues 1..30: 2.24-2.84% and 2.32-2.59%).
+_RAY_FRAMES = (np.eye(3), _rotation((1, 1, 1), 60), _rotation((1, -1, 0), 60))
+
+
 @dataclasses.dataclass(frozen=True)
 class Rings:
     """First rings of a point cloud: fixed-width padded connectivity (a JAX pytree).
@@ -535,8 +551,8 @@ def _ray_votes(
 ) -> np.ndarray:
     """Whether each ring, as listed, faces out of a closed surface in R^3, by ray parity.
 
-    From each point, rays run both ways along the coordinate axes within 60 degrees of its
-    ring's normal (steep enough to miss the ring's own neighbourhood). The number of times a
+    From each point, rays run both ways along the axes of ``_RAY_FRAMES`` within 60 degrees
+    of its ring's normal (steep enough to miss the ring's own neighbourhood). The number of times a
     ray crosses the surface (the ring triangles it passes through, those at one height counted
     once) is even from outside a closed surface and odd from inside, whatever the orientation
     of the triangles. Triangles of the point itself are left out, so the far face of a thin
@@ -546,21 +562,23 @@ def _ray_votes(
     if normal is None:
         normal = _ring_normals(points, tris)
     length = np.linalg.norm(normal, axis=1, keepdims=True)
-    steep = (np.abs(normal) >= 0.5 * length) & (length > 0)
     # Each triangle once (a place covered by several rings is one crossing anyway); its
     # orientation does not matter to the crossing test.
     t = np.sort(tris[mask], axis=1)
     t = t[np.lexsort(t.T[::-1])]
     t = t[np.concatenate([[True], (t[1:] != t[:-1]).any(axis=1)])]
-    v = points[t]  # (E, 3, 3)
-    edge = float(np.median(np.linalg.norm(v[:, 1] - v[:, 0], axis=1)))
+    edge = float(np.median(np.linalg.norm(points[t[:, 1]] - points[t[:, 0]], axis=1)))
     votes = np.zeros(len(points), np.int64)
-    for d in range(3):
-        rays = np.flatnonzero(steep[:, d])
-        if rays.size:
-            columns = _Columns.build(points, t, v, edge, d)
-            vote = np.concatenate(_in_blocks(columns.votes, rays.size, rays))
-            votes[rays] += np.where(normal[rays, d] > 0, vote, -vote)
+    for frame in _RAY_FRAMES:  # along the frame's axes: its coordinates are the cloud's
+        turned, turned_normal = points @ frame.T, normal @ frame.T
+        steep = (np.abs(turned_normal) >= 0.5 * length) & (length > 0)
+        v = turned[t]  # (E, 3, 3)
+        for d in range(3):
+            rays = np.flatnonzero(steep[:, d])
+            if rays.size:
+                columns = _Columns.build(turned, t, v, edge, d)
+                vote = np.concatenate(_in_blocks(columns.votes, rays.size, rays))
+                votes[rays] += np.where(turned_normal[rays, d] > 0, vote, -vote)
     return np.sign(votes)
 
 

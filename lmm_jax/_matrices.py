@@ -190,8 +190,8 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
     three vertices, it equals eq. 24 and the mesh's FEM matrix; where rings disagree it keeps
     the balance of every triangle that eq. 24 loses: on 2000 i.i.d. points in the unit square
     (no points on its edges) the first Neumann eigenvalues come within 1.3-4.2% against
-    10-45% with ``"average"``, and cheburashka's eigenvalues 1..30 within 2.34% (points only)
-    and 1.91% (mesh normals given) of linear FEM on its mesh, against 3.65% and 3.01%
+    10-45% with ``"average"``, and cheburashka's eigenvalues 1..30 within 2.37% (points only)
+    and 1.91% (mesh normals given) of linear FEM on its mesh, against 3.69% and 3.01%
     (``benchmarks/spectrum.py``).
 
     Args:

@@ -1339,8 +1339,8 @@ def build_rings(
         without ``normals``, rings open or not certain at ``k_max`` are rebuilt once in the
         plane of their neighbours' ring normals, or at a tip across the mean direction to its
         neighbours, and kept if they close (``REPAIR_NEIGHBOR_FRAME``; see the module
-        docstring): on cheburashka no ring stays open, the volume comes within 1.1% of its
-        mesh's and eigenvalues 1..30 within 2.3% of FEM. Where rings
+        docstring): on cheburashka no ring stays open, the volume comes within 0.94% of its
+        mesh's and eigenvalues 1..30 within 2.4% of FEM. Where rings
         disagree (e.g. across a gap thinner than the sampling), R^3 rings also vote by ray
         parity for the side that is outside, so a part tied to the rest by such rings does
         not come out inward (``REPAIR_RAY_PARITY`` marks the rings so turned); rings that

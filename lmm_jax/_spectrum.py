@@ -368,8 +368,8 @@ def eigs(
             ``"average-raw"`` (eq. 24) or ``"select"`` (eq. 25); see
             :func:`lmm_jax.stiffness_matrix`. Chosen by measurement: all four agree on the
             paper's grids and on spheres; where rings disagree, ``"elements"`` is the most
-            accurate. Eigenvalues 1..30 on cheburashka against linear FEM on its mesh: 2.34%
-            (points only; 3.65% ``"average"``, 3.53% ``"average-raw"``, 11.4% ``"select"``,
+            accurate. Eigenvalues 1..30 on cheburashka against linear FEM on its mesh: 2.37%
+            (points only; 3.69% ``"average"``, 3.57% ``"average-raw"``, 11.3% ``"select"``,
             which drops the coupling of every edge that only one end point has in its ring)
             and 1.91% with the mesh's normals given (3.01% ``"average"``); spot 0.14-0.15%
             with all but ``"select"`` (0.18%).

@@ -1255,12 +1255,9 @@ def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np
     redo = np.flatnonzero(~ring[4])
     nb = near[redo]
     mean = np.einsum("mkd,mk->md", _oriented_units(normal, flip)[nb], (ring[4] & ~ring[2])[nb])
-    ok = np.linalg.norm(mean, axis=1) > 0
-    redo, mean = redo[ok], mean[ok]
-    if redo.size == 0:
+    redo, out = _rebuild_across(frames, redo, mean, rebuild)
+    if out is None:
         return redo
-    frames[redo] = _normal_frames(mean)
-    out = rebuild(redo)
     # A closed ring must keep its vertices nearer than the mean distance to the 6 nearest
     # points: those are neighbours in any good plane (on cheburashka, rings that lost them
     # lengthened the paths: mean distance error from vertex 0 3.0% instead of 2.4%).
@@ -1286,13 +1283,18 @@ def _close_tips(pts, frames, ring: list, near, rows, rebuild) -> np.ndarray:
     rows = rows[(ring[1][rows] > 0) & ~ring[2][ends[0]] & ~ring[2][ends[1]]]
     towards = pts[near[rows]] - pts[rows, None]
     axis = (towards / np.linalg.norm(towards, axis=2, keepdims=True)).sum(axis=1)
+    rows, out = _rebuild_across(frames, rows, axis, rebuild)
+    return rows if out is None else _replace_rows(ring, rows, out, ~out[2])
+
+
+def _rebuild_across(frames, rows, axis, rebuild):
+    """Set the frames of ``rows`` to the planes across ``axis`` ``(M, 3)`` (rows with a zero
+    axis are left out) and rebuild their rings: the rows and the new rings (``None`` if no
+    row is left)."""
     ok = np.linalg.norm(axis, axis=1) > 0
-    rows, axis = rows[ok], axis[ok]
-    if rows.size == 0:
-        return rows
-    frames[rows] = _normal_frames(axis)
-    out = rebuild(rows)
-    return _replace_rows(ring, rows, out, ~out[2])
+    rows = rows[ok]
+    frames[rows] = _normal_frames(axis[ok])
+    return rows, (rebuild(rows) if rows.size else None)
 
 
 def build_rings(

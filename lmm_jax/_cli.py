@@ -612,9 +612,9 @@ def _parser() -> argparse.ArgumentParser:
         "surface; on_normal: a neighbour on the normal line was left out; ray_parity: the "
         "ring's side was decided by ray parity against its neighbours, where rings cross a "
         "thin gap; facing: neighbours whose normals (given, or the rings' own) face away were "
-        "left out; with --normals, pca_frame: the ring closed only in the PCA plane; without, "
-        "neighbor_frame: a ring open or not certain in the PCA plane was rebuilt in the plane "
-        "of its neighbours' ring normals), open rings, "
+        "left out; with --normals, pca_frame: the ring closed only in the PCA plane; "
+        "neighbor_frame: a ring open or not certain in its plane was rebuilt in one from its "
+        "neighbours, their ring normals or, at a tip, their directions), open rings, "
         "connected components, the area, and the volume when the surface is closed and in R^3."
         "\n\n" + _FORMATS_HELP,
     )

@@ -260,7 +260,7 @@ def test_sharp_tips_close(seed, given):
     rings = lmm.build_rings(points, normals=normals)
     assert rings.closed
     assert (np.asarray(rings.repairs)[-2:] & lmm.REPAIR_NEIGHBOR_FRAME).all()
-    # Inscribed at this spacing, the area and volume come out 0.5-0.7% and 1.1-1.2% low.
+    # Inscribed at this spacing, the area and volume come out 0.5-0.7% and 0.8-1.2% low.
     assert abs(float(lmm.area(points, rings)) / area - 1) < 0.01
     assert abs(float(lmm.volume(points, rings)) / volume - 1) < 0.015
 

@@ -1240,7 +1240,7 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
     return _replace_rows(ring, redo, out, keep)
 
 
-def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np.ndarray:
+def _retry_uncertain(pts, frames, ring: list, near, spacing, normal, flip, rebuild) -> np.ndarray:
     """Rebuild, in place on ``frames`` and ``ring``, the rings still open or not certain at
     ``k_max`` in better planes, and keep those that close (a closed one only if it keeps its
     nearest vertices). Returns the rows replaced.
@@ -1251,6 +1251,7 @@ def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np
     triangles across the feature whose circles no K can certify. The plane of the mean
     oriented ring normal of the certain, closed neighbours ``near`` ``(N, K)`` is better. A
     ring still open there goes to :func:`_close_tips`. A genuine boundary stays open in both.
+    ``spacing`` ``(N,)``: each point's mean distance to its 6 nearest points.
     """
     redo = np.flatnonzero(~ring[4])
     nb = near[redo]
@@ -1263,8 +1264,8 @@ def _retry_uncertain(pts, frames, ring: list, near, normal, flip, rebuild) -> np
     # lengthened the paths: mean distance error from vertex 0 3.0% instead of 2.4%).
     old, new = _padded(ring[0][redo], out[0])
     lost = (old >= 0) & ~(old[:, :, None] == new[:, None, :]).any(axis=2)
-    spacing = np.linalg.norm(pts[near[redo, :6]] - pts[redo, None], axis=2).mean(axis=1)
-    near_lost = lost & (np.linalg.norm(pts[old] - pts[redo, None], axis=2) < spacing[:, None])
+    dist = np.linalg.norm(pts[old] - pts[redo, None], axis=2)
+    near_lost = lost & (dist < spacing[redo, None])
     done = _replace_rows(ring, redo, out, ~out[2] & (ring[2][redo] | ~near_lost.any(axis=1)))
     tips = _close_tips(pts, frames, ring, near, redo[out[2] & ring[2][redo]], rebuild)
     return np.concatenate([done, tips])
@@ -1449,7 +1450,8 @@ def build_rings(
             retried[rebuilt] |= REPAIR_FACING
             again = assemble(always_vote=vote)
             verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
-        rebuilt = _retry_uncertain(pts, frames, ring, near, normal, flip, rebuild)
+        spacing = dist[:, 1:7].mean(axis=1)  # the k-d tree's distances, in leaf order
+        rebuilt = _retry_uncertain(pts, frames, ring, near, spacing, normal, flip, rebuild)
         if rebuilt.size:
             retried[rebuilt] |= REPAIR_NEIGHBOR_FRAME
             again = assemble(always_vote=vote)

@@ -53,6 +53,8 @@ tip, not a boundary) across the mean direction to its neighbours; each is kept i
 from __future__ import annotations
 
 import dataclasses
+import itertools
+import math
 import os
 import sys
 from concurrent.futures import ThreadPoolExecutor
@@ -101,10 +103,11 @@ _COS_RAY = np.cos(_RAY_TOL)
 # plane of a boundary point tilts towards the interior, which turns the straight angle between
 # its two boundary neighbours into a sliver of nearly pi (a cylinder grid gained 7% area).
 _GAP_TOL = 1e-2
-# The host step works on blocks of rows: a block's temporaries stay in cache (30% faster on one
-# core than whole arrays at 100k points) and NumPy releases the GIL in its loops, so blocks run
-# in parallel threads.
-_BLOCK = 8192
+# The host step works on blocks of rows of at most this many: a block's temporaries stay in
+# cache (30% faster on one core than whole arrays at 100k points) and NumPy releases the GIL in
+# its loops, so blocks run in parallel threads. Not much smaller: the GIL is still held between
+# NumPy calls, and with 8192 rows two threads ran the ring kernel only 1.3x as fast as one.
+_BLOCK = 16384
 # With oriented normals given, a neighbour whose normal makes more than this cosine's angle
 # (127 degrees) with the centre's lies on the far face of a thin part, not next to it on the
 # surface. Genuine neighbours turn that far only around a rim sampled more coarsely than its
@@ -286,16 +289,26 @@ jax.tree_util.register_dataclass(Rings)
 # Blocks
 
 
-def _in_blocks(fn, n_rows: int, *arrays) -> list:
-    """``fn`` on consecutive row blocks of ``arrays``, in threads; the list of its results."""
-    blocks = [slice(s, s + _BLOCK) for s in range(0, n_rows, _BLOCK)]
+def _in_blocks(fn, n_rows: int, *arrays, widths=None) -> list:
+    """``fn`` on consecutive row blocks of ``arrays``, in threads; the list of its results.
+
+    The blocks are of equal size and, from a quarter of ``_BLOCK`` rows on, as many as a
+    multiple of the cores, so that no core waits for the last block. With ``widths``
+    ``(n_rows,)`` ascending (the candidates per row of the ring kernel), blocks are also cut
+    where the width grows by half, so that a few wide rows do not widen a whole block.
+    """
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    workers = max(cores or 1, 1) if 4 * n_rows >= _BLOCK else 1
+    n_blocks = max(math.ceil(math.ceil(n_rows / _BLOCK) / workers) * workers, 1)
+    cuts = np.arange(0, n_rows, math.ceil(n_rows / n_blocks))
+    if widths is not None and n_rows:
+        ladder = 8 * 1.5 ** np.arange(math.log(max(widths[-1], 8) / 8, 1.5) + 1)
+        cuts = np.union1d(cuts, np.searchsorted(widths, ladder, side="right"))
+    cuts = np.unique(np.r_[cuts, n_rows])
+    blocks = [slice(a, b) for a, b in itertools.pairwise(cuts)]
     if len(blocks) <= 1:
         return [fn(*arrays)]
-    workers = min(
-        len(blocks),
-        len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count() or 1,
-    )
-    with ThreadPoolExecutor(workers) as pool:
+    with ThreadPoolExecutor(min(workers, len(blocks))) as pool:
         return list(pool.map(lambda b: fn(*(a[b] for a in arrays)), blocks))
 
 
@@ -744,13 +757,16 @@ def _graham(zx, zy, alive, pri, pri_centre):
 
 def _tangent_coords(points, frames, centres, nbr):
     """Tangent coordinates (eq. 2) ``y0, y1`` and squared distances ``d2`` of the neighbours
-    ``nbr`` ``(M, K)`` about ``centres`` ``(M,)``, and whether each lies onto the normal (its
-    projection vanishes: it cannot be ordered by angle and is left out)."""
-    diff = points[nbr] - points[centres][:, None]
+    ``nbr`` about ``centres`` (any shape that broadcasts against ``nbr``), and whether each
+    lies onto the normal (its projection vanishes: it cannot be ordered by angle and is left
+    out). Coordinate by coordinate: the gathers then produce the layout of ``nbr`` directly
+    (the ring kernel's slot-major one), with no ``(M, K, n)`` temporary."""
     frame = frames[centres]
-    y0 = np.einsum("mkd,md->mk", diff, frame[:, :, 0])
-    y1 = np.einsum("mkd,md->mk", diff, frame[:, :, 1])
-    d2 = np.einsum("mkd,mkd->mk", diff, diff)
+    y0 = y1 = d2 = 0.0
+    for d in range(points.shape[1]):
+        coord = points[:, d]
+        diff = coord[nbr] - coord[centres]
+        y0, y1, d2 = y0 + diff * frame[..., d, 0], y1 + diff * frame[..., d, 1], d2 + diff * diff
     return y0, y1, d2, y0 * y0 + y1 * y1 <= 1e-16 * d2
 
 
@@ -768,10 +784,8 @@ def _local_rings(points, frames, centres, nbr, priority):
     cols = np.arange(m_rows)
     padding = nbr < 0
     nbr = np.where(padding, centres[:, None], nbr)
-    y0, y1, d2, on_normal = (
-        np.ascontiguousarray(a.T) for a in _tangent_coords(points, frames, centres, nbr)
-    )
     padding, nbr = np.ascontiguousarray(padding.T), np.ascontiguousarray(nbr.T)
+    y0, y1, d2, on_normal = _tangent_coords(points, frames, centres, nbr)
     on_normal &= ~padding
     theta = np.arctan2(y1, y0)
     theta[theta == -np.pi] = np.pi
@@ -854,7 +868,9 @@ def _can_change(points, frames, centres, verts, count, cand, old):
     """
 
     def images(idx, sel=slice(None)):  # images, unit directions, whether onto the normal
-        y0, y1, d2, on_normal = _tangent_coords(points, frames, centres[sel], np.maximum(idx, 0))
+        y0, y1, d2, on_normal = _tangent_coords(
+            points, frames, centres[sel, None], np.maximum(idx, 0)
+        )
         r = np.sqrt(y0 * y0 + y1 * y1)
         inv, unit = 1.0 / np.where(idx >= 0, d2, 1.0), 1.0 / np.where(r > 0, r, 1.0)
         return y0 * inv, y1 * inv, y0 * unit, y1 * unit, on_normal
@@ -877,16 +893,19 @@ def _can_change(points, frames, centres, verts, count, cand, old):
     on_ray = (turn_q - turn_a[rows, first] <= _RAY_TOL) | (end - turn_q <= _RAY_TOL)
     can = (cand >= 0) & (~clear | on_ray | on_normal)
     keep_new, keep_old = can.copy(), np.zeros(old.shape, bool)
-    some = np.flatnonzero(can.any(axis=1))
-    if some.size:  # within _RAY_TOL of the direction of a candidate that can change the ring
-        c, s, k = cq[some, None, :], sq[some, None, :], can[some, None, :]
+    row, col = np.nonzero(can)  # about 1.4 of 12 candidates per row on random points
+    if row.size:  # within _RAY_TOL of the direction of a candidate that can change the ring
+        first_of = np.flatnonzero(np.r_[True, row[1:] != row[:-1]])
+        some = row[first_of]
+        c, s = cq[row, col, None], sq[row, col, None]
 
-        def close(cos, sin):
-            return ((cos[:, :, None] * c + sin[:, :, None] * s >= _COS_RAY) & k).any(axis=2)
+        def close(cos, sin):  # (rows of ``some``, Q or O), by (row, candidate) pairs
+            return np.logical_or.reduceat(cos * c + sin * s >= _COS_RAY, first_of, axis=0)
 
-        keep_new[some] |= (cand[some] >= 0) & close(cq[some], sq[some])
+        keep_new[some] |= (cand[some] >= 0) & close(cq[row], sq[row])
         _, _, co, so, _ = images(old[some], some)
-        keep_old[some] = (old[some] >= 0) & close(co, so)
+        pair = np.repeat(np.arange(some.size), np.diff(np.r_[first_of, row.size]))
+        keep_old[some] = (old[some] >= 0) & close(co[pair], so[pair])
     return keep_new, keep_old
 
 
@@ -965,6 +984,7 @@ def _adaptive_rings(
     r_out = dist[todo, k0 + 1] if k0 + 1 < dist.shape[1] else np.full(m_rows, np.inf)
     bound = np.empty(m_rows)  # per row: every point closer than this has been a candidate
     compute = rows  # the rows whose candidates can change their rings
+    n_cand = None
     while True:
         bound[rows] = r_out
         if compute.size:
@@ -973,6 +993,7 @@ def _adaptive_rings(
                 compute.size,
                 todo[compute],
                 nb,
+                widths=n_cand,
             )
             width = max(p[0].shape[1] for p in parts)
             if width > verts.shape[1]:
@@ -1038,7 +1059,7 @@ def _adaptive_rings(
         n_cand = (nb >= 0).sum(axis=1)
         changes = np.flatnonzero((new >= 0).any(axis=1) | (again >= 0).any(axis=1))
         changes = changes[np.argsort(n_cand[changes], kind="stable")]
-        compute, nb = rows[changes], nb[changes]
+        compute, nb, n_cand = rows[changes], nb[changes], n_cand[changes]
         r_out = d2[:, kk + 1] if kk + 1 < q else np.full(rows.size, np.inf)
 
 
@@ -1060,6 +1081,17 @@ def _replace_rows(ring: list, rows: np.ndarray, out, keep: np.ndarray) -> np.nda
 # Assembly
 
 
+def _triangle_block(centre, verts, mask, nxt, dtype):
+    """Triangles ``(M, T, 3)`` of ``dtype`` of the rings of ``centre`` ``(M,)`` with vertex
+    lists ``verts`` ``(M, R)``: ``(centre, verts[t], verts[nxt[t]])`` where ``mask`` ``(M, T)``,
+    ``(centre, centre, centre)`` elsewhere."""
+    tris = np.empty(mask.shape + (3,), dtype)
+    tris[:, :, 0] = centre[:, None]
+    tris[:, :, 1] = np.where(mask, verts[:, : mask.shape[1]], centre[:, None])
+    tris[:, :, 2] = np.where(mask, np.take_along_axis(verts, nxt, axis=1), centre[:, None])
+    return tris
+
+
 def _triangles_from_rings(verts, count, is_open, dtype=np.int64):
     """Ring vertex lists ``(N, R)`` to triangles ``(N, T, 3)`` of ``dtype``, their mask and,
     for each triangle, the positions of its ``j`` and ``k`` in the vertex list ``(N, T, 2)``."""
@@ -1069,14 +1101,8 @@ def _triangles_from_rings(verts, count, is_open, dtype=np.int64):
     t = max(int(n_tri.max()), 1)
     mask = ar[None, :t] < n_tri[:, None]
     nxt = np.where(ar[:t] + 1 < count[:, None], ar[:t] + 1, 0)
-
-    def block(centre, v, m, n):  # in row blocks: their temporaries stay in cache
-        tris = np.empty((len(v), t, 3), dtype)
-        tris[:, :, 0] = centre[:, None]
-        tris[:, :, 1] = np.where(m, v[:, :t], centre[:, None])
-        tris[:, :, 2] = np.where(m, np.take_along_axis(v, n, axis=1), centre[:, None])
-        return tris
-
+    # In row blocks: their temporaries stay in cache.
+    block = lambda *a: _triangle_block(*a, dtype)  # noqa: E731
     tris = np.concatenate(_in_blocks(block, n_pts, np.arange(n_pts), verts, mask, nxt))
     positions = np.empty((n_pts, t, 2), np.int64)
     positions[:, :, 0], positions[:, :, 1] = ar[:t], nxt
@@ -1298,6 +1324,60 @@ def _rebuild_across(frames, rows, axis, rebuild):
     return rows, (rebuild(rows) if rows.size else None)
 
 
+def _caller_order(order, verts, count, is_open, flip, mask, positions, pattern):
+    """The ring arrays of :class:`Rings`, built in the k-d tree's leaf order, in the caller's.
+
+    The rings ``flip`` are reversed on the way: their vertex lists, the triangles' slots and
+    opposite entries. Rows move from ``inv[r]`` to ``r``, point indices ``q`` become
+    ``order[q]`` and flat entries ``row * J + s`` become ``order[row] * J + s``. Each block of
+    the caller's rows is done at once, in threads, into int32 and bool arrays. Returns ``inv``
+    and the arrays by field name.
+    """
+    n_pts = order.size
+    inv = np.empty_like(order)
+    inv[order] = np.arange(n_pts)
+    neighbors, nmask, twin, in_ring, vert_slot, opposite = pattern
+    width, n_tri = twin.shape[1], mask.shape[1]
+    flat_twin = twin.reshape(-1)
+    out = {
+        "triangles": np.empty((n_pts, n_tri, 3), np.int32),
+        "triangle_mask": mask[inv],
+        "triangle_slots": np.empty((n_pts, n_tri, 2), np.int32),
+        "neighbors": np.empty((n_pts, width), np.int32),
+        "neighbor_mask": nmask[inv],
+        "twin": np.empty((n_pts, width), np.int32),
+        "opposite": np.empty((n_pts, n_tri), np.int32),
+        "in_ring": in_ring[inv],
+    }
+
+    def caller_flat(flat):
+        row, slot = np.divmod(flat, width)
+        return order[row] * width + slot
+
+    def block(rows):
+        at, leaf = slice(rows[0], rows[-1] + 1), inv[rows]
+        c, f, m = count[leaf], flip[leaf], mask[leaf]
+        v = _reverse(verts[leaf], c, f)
+        v = np.where(v >= 0, order[v], -1)
+        pos = positions[leaf]
+        out["triangles"][at] = _triangle_block(rows, v, m, pos[:, :, 1], np.int32)
+        slots = np.take_along_axis(_reverse(vert_slot[leaf], c, f), pos.reshape(rows.size, -1), 1)
+        out["triangle_slots"][at] = slots.reshape(rows.size, n_tri, 2) * m[..., None]
+        # Reversing a list of c vertices turns the former triangle (i, a, b) at (c - 2 - t)
+        # mod c into (i, b, a) at t: its opposite entry is the twin of (a, b).
+        t = np.arange(n_tri)
+        turned = f[:, None] & m
+        old_t = np.where(turned, (c[:, None] - 2 - t) % np.maximum(c, 1)[:, None], t)
+        opp = np.take_along_axis(opposite[leaf], old_t, axis=1)
+        opp[turned] = flat_twin[opp[turned]]
+        out["opposite"][at] = caller_flat(opp)
+        out["twin"][at] = caller_flat(twin[leaf])
+        out["neighbors"][at] = order[neighbors[leaf]]
+
+    _in_blocks(block, n_pts, np.arange(n_pts))
+    return inv, out
+
+
 def build_rings(
     points,
     k: int | None = None,
@@ -1457,21 +1537,10 @@ def build_rings(
             again = assemble(always_vote=vote)
             verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
-    neighbors, nmask, twin, in_ring, vert_slot, opposite = pattern
-    verts = _reverse(verts, count, flip)
-    slots = np.take_along_axis(_reverse(vert_slot, count, flip), positions.reshape(n_pts, -1), 1)
-    slots = slots.reshape(positions.shape) * mask[..., None]
-    # Reversing a list of c vertices turns the former triangle (i, a, b) at (c - 2 - t) mod c
-    # into (i, b, a) at t: its opposite entry is the twin of (a, b).
-    t = np.arange(mask.shape[1])
-    turned = flip[:, None] & mask
-    old_t = np.where(turned, (count[:, None] - 2 - t) % np.maximum(count, 1)[:, None], t)
-    opposite = np.take_along_axis(opposite, old_t, axis=1)
-    opposite[turned] = twin.reshape(-1)[opposite[turned]]
+    neighbors, nmask = pattern[:2]
     owner = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
     ring_graph = sp.coo_matrix((np.ones(owner.size), (owner, neighbors[nmask])), (n_pts, n_pts))
     n_components = csgraph.connected_components(ring_graph, directed=False)[0]
-
     repairs = (
         tie * REPAIR_TIE
         + (~certified & ~is_open) * REPAIR_UNCERTIFIED
@@ -1480,30 +1549,15 @@ def build_rings(
         + on_normal * REPAIR_ON_NORMAL
         + retried
     ).astype(np.uint8)
-    # Back from leaf order to the caller's order: rows move, and so do index values.
-    inv = np.empty_like(order)
-    inv[order] = np.arange(n_pts)
-    width = twin.shape[1]
-    twin_row, twin_slot = np.divmod(twin[inv], width)
-    opp_row, opp_slot = np.divmod(opposite[inv], width)
-    # Triangles from the (smaller) vertex lists in the caller's order: the same as mapping them.
-    caller_verts = np.where(verts >= 0, order[verts], -1)[inv]
-    tris = _triangles_from_rings(caller_verts, count[inv], is_open[inv], np.int32)[0]
-    # Cast on the host and device_put: jnp.asarray would compile a conversion kernel per array.
-    as32 = lambda a: jax.device_put(a.astype(np.int32))  # noqa: E731
+    inv, out = _caller_order(order, verts, count, is_open, flip, mask, positions, pattern)
+    # device_put of host arrays: jnp.asarray would compile a conversion kernel per array.
+    put = jax.device_put
     return Rings(
-        triangles=jax.device_put(tris),
-        triangle_mask=jax.device_put(mask[inv]),
-        triangle_slots=as32(slots[inv]),
-        neighbors=as32(order[neighbors[inv]]),
-        neighbor_mask=jax.device_put(nmask[inv]),
-        twin=as32(order[twin_row] * width + twin_slot),
-        opposite=as32(order[opp_row] * width + opp_slot),
-        in_ring=jax.device_put(in_ring[inv]),
-        boundary=jax.device_put(is_open[inv]),
-        repairs=jax.device_put(repairs[inv]),
-        k=as32(k_used[inv]),
-        knn=as32(order[idx[inv, : kp + 1]]),
+        **{name: put(a) for name, a in out.items()},
+        boundary=put(is_open[inv]),
+        repairs=put(repairs[inv]),
+        k=put(k_used[inv].astype(np.int32)),
+        knn=put(order[idx[inv, : kp + 1]].astype(np.int32)),
         n_points=n_pts,
         dim=dim,
         n_boundary=int(is_open.sum()),

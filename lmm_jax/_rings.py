@@ -308,8 +308,20 @@ def _in_blocks(fn, n_rows: int, *arrays, widths=None) -> list:
     blocks = [slice(a, b) for a, b in itertools.pairwise(cuts)]
     if len(blocks) <= 1:
         return [fn(*arrays)]
-    with ThreadPoolExecutor(min(workers, len(blocks))) as pool:
-        return list(pool.map(lambda b: fn(*(a[b] for a in arrays)), blocks))
+    return list(_pool("blocks", workers).map(lambda b: fn(*(a[b] for a in arrays)), blocks))
+
+
+_POOLS: dict = {}
+
+
+def _pool(name: str, workers: int) -> ThreadPoolExecutor:
+    """A thread pool kept for the process. New threads for every call would each take a new
+    malloc arena, and their freed memory would not be reused: at 100k points the peak RSS
+    after three calls was 1040 MiB instead of 841. Tasks must not wait on tasks of the same
+    pool (``fn`` of :func:`_in_blocks` does not call it)."""
+    if (name, workers) not in _POOLS:
+        _POOLS[name, workers] = ThreadPoolExecutor(workers, thread_name_prefix=f"lmm_jax_{name}")
+    return _POOLS[name, workers]
 
 
 # --------------------------------------------------------------------------------------------
@@ -946,7 +958,7 @@ def _facing_rows(pts, unit, verts, cos_min, exterior):
 def _adaptive_rings(
     pts,
     frames,
-    tree,
+    query,
     dist,
     idx,
     todo,
@@ -1023,7 +1035,7 @@ def _adaptive_rings(
         # there are any (62% of the rings not certain at K = 12 on 100k random points).
         kk, rows = min(2 * kk, k_max), redo
         q = min(kk + 2, pts.shape[0])
-        d2, i2 = tree.query(pts[todo[rows]], k=q, workers=-1)
+        d2, i2 = query(pts[todo[rows]], q)
         ring_now = verts[rows, : max(int(count[rows].max()), 1)]
         # New candidates by distance, not by rank: another query may rank points at equal
         # distances (symmetric meshes, grids) differently, which would skip or repeat them.
@@ -1324,18 +1336,16 @@ def _rebuild_across(frames, rows, axis, rebuild):
     return rows, (rebuild(rows) if rows.size else None)
 
 
-def _caller_order(order, verts, count, is_open, flip, mask, positions, pattern):
+def _caller_order(order, inv, verts, count, is_open, flip, mask, positions, pattern):
     """The ring arrays of :class:`Rings`, built in the k-d tree's leaf order, in the caller's.
 
     The rings ``flip`` are reversed on the way: their vertex lists, the triangles' slots and
     opposite entries. Rows move from ``inv[r]`` to ``r``, point indices ``q`` become
-    ``order[q]`` and flat entries ``row * J + s`` become ``order[row] * J + s``. Each block of
-    the caller's rows is done at once, in threads, into int32 and bool arrays. Returns ``inv``
-    and the arrays by field name.
+    ``order[q]`` and flat entries ``row * J + s`` become ``order[row] * J + s`` (``inv`` is
+    the inverse permutation of ``order``). Each block of the caller's rows is done at once, in
+    threads, into int32 and bool arrays. Returns the arrays by field name.
     """
     n_pts = order.size
-    inv = np.empty_like(order)
-    inv[order] = np.arange(n_pts)
     neighbors, nmask, twin, in_ring, vert_slot, opposite = pattern
     width, n_tri = twin.shape[1], mask.shape[1]
     flat_twin = twin.reshape(-1)
@@ -1375,7 +1385,7 @@ def _caller_order(order, verts, count, is_open, flip, mask, positions, pattern):
         out["neighbors"][at] = order[neighbors[leaf]]
 
     _in_blocks(block, n_pts, np.arange(n_pts))
-    return inv, out
+    return out
 
 
 def build_rings(
@@ -1456,13 +1466,20 @@ def build_rings(
         raise ValueError("points are collinear: they sample a curve, not a 2-manifold")
 
     # Work in the k-d tree's leaf order: neighbours are then close in memory, which makes the
-    # gathers of the construction faster on large clouds (20% at 400k points). Results are
+    # gathers of the construction faster (10% at 100k points, 35% at 400k). Results are
     # mapped back at the end; ties are decided by the original indices.
-    order = cKDTree(pts).indices
-    pts = pts[order]
     tree = cKDTree(pts)
+    order = tree.indices
+    inv = np.empty_like(order)
+    inv[order] = np.arange(n_pts)
+    pts = pts[order]
+
+    def query(x, k):  # the k nearest points of x, in leaf order
+        d, i = tree.query(x, k=k, workers=-1)
+        return d, inv[i]
+
     n_query = min(max(k0, kp) + 2, n_pts)
-    dist, idx = tree.query(pts, k=n_query, workers=-1)
+    dist, idx = query(pts, n_query)
     scale = np.sqrt(spread[0] / n_pts)
     dup = dist[:, 1] <= 1e-12 * scale
     if dup.any():
@@ -1481,7 +1498,19 @@ def build_rings(
 
     def rebuild(todo, facing=None, cos_min=_FACING, exterior=False):
         return _adaptive_rings(
-            pts, frames, tree, dist, idx, todo, k0, k_max, order, verbose, facing, cos_min, exterior
+            pts,
+            frames,
+            query,
+            dist,
+            idx,
+            todo,
+            k0,
+            k_max,
+            order,
+            verbose,
+            facing,
+            cos_min,
+            exterior,
         )
 
     ring = list(rebuild(np.arange(n_pts)))
@@ -1502,20 +1531,19 @@ def build_rings(
         in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
         # NumPy's sorts and gathers release the GIL: the pattern, which depends on the sets of
         # ring vertices only, is built on another core meanwhile.
-        with ThreadPoolExecutor(1) as pool:
-            pattern = pool.submit(_pattern, verts, in_tri, mask, positions)
-            normal = _ring_normals(pts, tris) if dim == 3 else None
-            flip, conflict, labels, voted = _orient_rings(
-                pts,
-                tris,
-                mask,
-                frames_oriented=normals is not None,
-                votes=(lambda: _ray_votes(pts, tris, mask, normal)) if dim == 3 else None,
-                always_vote=always_vote,
-            )
-            if dim == 3:
-                flip ^= _outward(pts, normal, flip, labels)[labels]
-            return verts, tris, mask, positions, normal, flip, conflict, voted, pattern.result()
+        pattern = _pool("pattern", 1).submit(_pattern, verts, in_tri, mask, positions)
+        normal = _ring_normals(pts, tris) if dim == 3 else None
+        flip, conflict, labels, voted = _orient_rings(
+            pts,
+            tris,
+            mask,
+            frames_oriented=normals is not None,
+            votes=(lambda: _ray_votes(pts, tris, mask, normal)) if dim == 3 else None,
+            always_vote=always_vote,
+        )
+        if dim == 3:
+            flip ^= _outward(pts, normal, flip, labels)[labels]
+        return verts, tris, mask, positions, normal, flip, conflict, voted, pattern.result()
 
     verts, tris, mask, positions, normal, flip, conflict, voted, pattern = assemble()
     if dim == 3 and normals is None:
@@ -1549,7 +1577,7 @@ def build_rings(
         + on_normal * REPAIR_ON_NORMAL
         + retried
     ).astype(np.uint8)
-    inv, out = _caller_order(order, verts, count, is_open, flip, mask, positions, pattern)
+    out = _caller_order(order, inv, verts, count, is_open, flip, mask, positions, pattern)
     # device_put of host arrays: jnp.asarray would compile a conversion kernel per array.
     put = jax.device_put
     return Rings(

@@ -338,12 +338,14 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     coords = np.ascontiguousarray(points.T)
 
     def eigen(rows):
-        nb = coords[:, rows]  # (n, M, kp+1), the point itself included
-        centred = nb - nb.mean(axis=2, keepdims=True)
-        if dim == 3:  # the six entries, each over contiguous rows
+        # Slot-major (n, kp+1, M), the point itself included: the sums over the neighbours
+        # then run over contiguous rows (the centring took half the time across them).
+        nb = coords[:, np.ascontiguousarray(rows.T)]
+        centred = nb - nb.mean(axis=1, keepdims=True)
+        if dim == 3:  # the six entries
             pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
-            return _eigen_3x3(*(np.einsum("mk,mk->m", centred[a], centred[b]) for a, b in pairs))
-        evals, evecs = np.linalg.eigh(np.einsum("amk,bmk->mab", centred, centred))  # ascending
+            return _eigen_3x3(*(np.einsum("km,km->m", centred[a], centred[b]) for a, b in pairs))
+        evals, evecs = np.linalg.eigh(np.einsum("akm,bkm->mab", centred, centred))  # ascending
         return evals, evecs[:, :, [-1, -2]]
 
     parts = _in_blocks(eigen, n_pts, knn)
@@ -783,6 +785,12 @@ def _tangent_coords(points, frames, centres, nbr):
     return y0, y1, d2, y0 * y0 + y1 * y1 <= 1e-16 * d2
 
 
+def _ccw(d):
+    """Differences ``d`` of angles in (-pi, pi], counter-clockwise in [0, 2 pi): the same
+    values as ``np.mod(d, 2 * np.pi)`` at a third of the cost."""
+    return np.where(d < 0, d + 2 * np.pi, d)
+
+
 def _local_rings(points, frames, centres, nbr, priority):
     """First rings of ``centres`` from their candidate neighbours ``nbr`` ``(M, K)``.
 
@@ -823,7 +831,7 @@ def _local_rings(points, frames, centres, nbr, priority):
     slot = np.arange(width)[:, None]
     # Angles are sorted, so a ring with no two consecutive neighbours that close has none.
     step_one = (slot + 1) % np.maximum(n_alive, 1) * m_rows + cols
-    near_one = (slot < n_alive) & (np.mod(theta.take(step_one) - theta, 2 * np.pi) < _RAY_TOL)
+    near_one = (slot < n_alive) & (_ccw(theta.take(step_one) - theta) < _RAY_TOL)
     sub = np.flatnonzero(near_one.any(axis=0) & (n_alive > 1))
     if sub.size:
         # C order: the flat indices below (and the writes through keep.reshape) assume it.
@@ -832,7 +840,7 @@ def _local_rings(points, frames, centres, nbr, priority):
         for step in range(1, int(n_sub.max())):
             other = (slot + step) % n_sub * sub.size + np.arange(sub.size)  # cyclic, alive only
             close = (slot < n_sub) & (step < n_sub)
-            close &= np.mod(t.take(other) - t, 2 * np.pi) < _RAY_TOL
+            close &= _ccw(t.take(other) - t) < _RAY_TOL
             if not close.any():
                 break
             far = dist.take(other)
@@ -846,7 +854,7 @@ def _local_rings(points, frames, centres, nbr, priority):
     verts, theta, zx, zy = nbr.take(pos), theta.take(pos), zx.take(pos), zy.take(pos)
     valid = slot < count
     nxt = np.where(slot + 1 < count, slot + 1, 0) * m_rows + cols
-    gap = np.where(valid, np.mod(theta.take(nxt) - theta, 2 * np.pi), 0.0)
+    gap = np.where(valid, _ccw(theta.take(nxt) - theta), 0.0)
     gap[0, count == 1] = 2 * np.pi
     is_open = (gap >= np.pi - _GAP_TOL).any(axis=0) | (count < 3)
     start = np.where(is_open, np.argmax(gap, axis=0) + 1, 0)

@@ -1130,13 +1130,6 @@ def _triangles_from_rings(verts, count, is_open, dtype=np.int64):
     return tris, mask, positions
 
 
-def _reverse(verts, count, flip):
-    """Reverse the ring vertex lists where ``flip`` (which reverses their triangles)."""
-    ar = np.arange(verts.shape[1])
-    order = np.where(flip[:, None] & (ar < count[:, None]), count[:, None] - 1 - ar, ar)
-    return np.take_along_axis(verts, order, axis=1)
-
-
 def _outward(points, normal, flip, labels):
     """Which components (in R^3) enclose negative volume once the rings ``flip`` are reversed.
 
@@ -1349,7 +1342,7 @@ def _rebuild_across(frames, rows, axis, rebuild):
     return rows, (rebuild(rows) if rows.size else None)
 
 
-def _caller_order(order, inv, verts, count, is_open, flip, mask, positions, pattern):
+def _caller_order(order, inv, verts, count, flip, mask, pattern):
     """The ring arrays of :class:`Rings`, built in the k-d tree's leaf order, in the caller's.
 
     The rings ``flip`` are reversed on the way: their vertex lists, the triangles' slots and
@@ -1372,30 +1365,34 @@ def _caller_order(order, inv, verts, count, is_open, flip, mask, positions, patt
         "opposite": np.empty((n_pts, n_tri), np.int32),
         "in_ring": in_ring[inv],
     }
-
-    def caller_flat(flat):
-        row, slot = np.divmod(flat, width)
-        return order[row] * width + slot
+    ar, t = np.arange(verts.shape[1]), np.arange(n_tri)
 
     def block(rows):
         at, leaf = slice(rows[0], rows[-1] + 1), inv[rows]
-        c, f, m = count[leaf], flip[leaf], mask[leaf]
-        v = _reverse(verts[leaf], c, f)
-        v = np.where(v >= 0, order[v], -1)
-        pos = positions[leaf]
-        out["triangles"][at] = _triangle_block(rows, v, m, pos[:, :, 1], np.int32)
-        slots = np.take_along_axis(_reverse(vert_slot[leaf], c, f), pos.reshape(rows.size, -1), 1)
-        out["triangle_slots"][at] = slots.reshape(rows.size, n_tri, 2) * m[..., None]
+        c, f, m = count[leaf][:, None], flip[leaf][:, None], mask[leaf]
+        reverse = np.where(f & (ar < c), c - 1 - ar, ar)
+        v = np.take_along_axis(verts[leaf], reverse, axis=1)
+        nxt = np.where(t + 1 < c, t + 1, 0)  # the ring triangle t is (i, v[t], v[nxt[t]])
+        tris = _triangle_block(rows, np.where(v >= 0, order[v], -1), m, nxt, np.int32)
+        out["triangles"][at] = tris
+        slots = np.take_along_axis(vert_slot[leaf], reverse, axis=1)
+        out["triangle_slots"][at, :, 0] = slots[:, :n_tri] * m
+        out["triangle_slots"][at, :, 1] = np.take_along_axis(slots, nxt, axis=1) * m
         # Reversing a list of c vertices turns the former triangle (i, a, b) at (c - 2 - t)
         # mod c into (i, b, a) at t: its opposite entry is the twin of (a, b).
-        t = np.arange(n_tri)
-        turned = f[:, None] & m
-        old_t = np.where(turned, (c[:, None] - 2 - t) % np.maximum(c, 1)[:, None], t)
+        turned = f & m
+        old_t = c - 2 - t
+        old_t = np.where(turned, np.where(old_t < 0, old_t + c, old_t), t)
         opp = np.take_along_axis(opposite[leaf], old_t, axis=1)
         opp[turned] = flat_twin[opp[turned]]
-        out["opposite"][at] = caller_flat(opp)
-        out["twin"][at] = caller_flat(twin[leaf])
-        out["neighbors"][at] = order[neighbors[leaf]]
+        # An entry's row is known without dividing: the opposite entry of (i, j, k) is in the
+        # row of j (i for padding), and the twin of (i, j) in the row of j (i for padding:
+        # the neighbour slots' padding value).
+        j = np.where(m, v[:, :n_tri], leaf[:, None])
+        out["opposite"][at] = tris[:, :, 1] * width + (opp - j * width)
+        nbr = neighbors[leaf]
+        out["neighbors"][at] = caller = order[nbr]
+        out["twin"][at] = caller * width + (twin[leaf] - nbr * width)
 
     _in_blocks(block, n_pts, np.arange(n_pts))
     return out
@@ -1590,7 +1587,7 @@ def build_rings(
         + on_normal * REPAIR_ON_NORMAL
         + retried
     ).astype(np.uint8)
-    out = _caller_order(order, inv, verts, count, is_open, flip, mask, positions, pattern)
+    out = _caller_order(order, inv, verts, count, flip, mask, pattern)
     # device_put of host arrays: jnp.asarray would compile a conversion kernel per array.
     put = jax.device_put
     return Rings(

@@ -967,7 +967,7 @@ def _facing_rows(pts, unit, verts, cos_min, exterior):
 def _adaptive_rings(
     pts,
     frames,
-    query,
+    find,
     dist,
     idx,
     todo,
@@ -1044,7 +1044,7 @@ def _adaptive_rings(
         # there are any (62% of the rings not certain at K = 12 on 100k random points).
         kk, rows = min(2 * kk, k_max), redo
         q = min(kk + 2, pts.shape[0])
-        d2, i2 = query(pts[todo[rows]], q)
+        d2, i2 = find(pts[todo[rows]], q)
         ring_now = verts[rows, : max(int(count[rows].max()), 1)]
         # New candidates by distance, not by rank: another query may rank points at equal
         # distances (symmetric meshes, grids) differently, which would skip or repeat them.
@@ -1484,12 +1484,11 @@ def build_rings(
     inv[order] = np.arange(n_pts)
     pts = pts[order]
 
-    def query(x, k):  # the k nearest points of x, in leaf order
+    def find(x, k):  # distances and leaf-order indices of the k nearest points of x
         d, i = tree.query(x, k=k, workers=-1)
         return d, inv[i]
 
-    n_query = min(max(k0, kp) + 2, n_pts)
-    dist, idx = query(pts, n_query)
+    dist, idx = find(pts, min(max(k0, kp) + 2, n_pts))
     scale = np.sqrt(spread[0] / n_pts)
     dup = dist[:, 1] <= 1e-12 * scale
     if dup.any():
@@ -1508,19 +1507,7 @@ def build_rings(
 
     def rebuild(todo, facing=None, cos_min=_FACING, exterior=False):
         return _adaptive_rings(
-            pts,
-            frames,
-            query,
-            dist,
-            idx,
-            todo,
-            k0,
-            k_max,
-            order,
-            verbose,
-            facing,
-            cos_min,
-            exterior,
+            pts, frames, find, dist, idx, todo, k0, k_max, order, verbose, facing, cos_min, exterior
         )
 
     ring = list(rebuild(np.arange(n_pts)))

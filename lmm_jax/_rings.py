@@ -504,20 +504,21 @@ def _orient_rings(
     pair = ~first
     a, b = owner[head[pair]], owner[pair]
     rel = parity[head[pair]] * parity[pair]
+    # Per pair of rings: the triangles they share and the sum of their relative signs, summed
+    # by a CSR conversion (half the time of np.unique at 1M points): the entries 1024 + rel
+    # add up to 1024 * shared + agree, with |agree| <= shared < 512.
     lo, hi = np.minimum(a, b), np.maximum(a, b)
-    pair_key, inverse = np.unique(lo * n_pts + hi, return_inverse=True)
-    agree = np.bincount(inverse, weights=rel)
-    shared = np.bincount(inverse)
-    pa, pb = np.divmod(pair_key, n_pts)
+    pairs = sp.coo_matrix((rel + 1024.0, (lo, hi)), shape=(n_pts, n_pts)).tocsr()
+    shared = np.rint(pairs.data / 1024.0)
+    agree, shared = pairs.data - 1024.0 * shared, shared.astype(np.int64)
+    pa = np.repeat(np.arange(n_pts), np.diff(pairs.indptr))
+    pb = pairs.indices.astype(np.int64)
+    pair_key = pa * n_pts + pb  # sorted
     n_comp, labels = csgraph.connected_components(
         sp.coo_matrix((shared, (pa, pb)), shape=(n_pts, n_pts)), directed=False
     )
     _, roots = np.unique(labels, return_index=True)
-    # Relative sign of each pair, looked up by (node, predecessor) in either order.
-    edge_rel = np.where(agree < 0, -1.0, 1.0)
-    edge_rel = sp.csr_matrix(
-        (np.tile(edge_rel, 2), (np.r_[pa, pb], np.r_[pb, pa])), shape=(n_pts, n_pts)
-    )
+    edge_rel = np.where(agree < 0, -1.0, 1.0)  # relative sign of each pair, by pair_key
 
     def signs(tree_rows, tree_cols):
         # A super-root joined to one point per component makes the forest a single tree.
@@ -528,7 +529,8 @@ def _orient_rings(
         pred[n_pts] = n_pts
         sign = np.ones(n_pts + 1)
         inner = np.flatnonzero(pred[:n_pts] != n_pts)
-        sign[inner] = np.asarray(edge_rel[inner, pred[inner]]).ravel()
+        lo, hi = np.minimum(inner, pred[inner]), np.maximum(inner, pred[inner])
+        sign[inner] = edge_rel[np.searchsorted(pair_key, lo * n_pts + hi)]
         while (pred != n_pts).any():  # pointer jumping: sign becomes the product up to the root
             sign = sign * sign[pred]
             pred = pred[pred]

@@ -1171,11 +1171,15 @@ def _pattern(verts, in_tri, mask, positions):
     n_pts = verts.shape[0]
     rows = np.arange(n_pts, dtype=np.int64)[:, None]
     # Each ring lists distinct vertices, so sorting within rows sorts the keys.
-    ring_keys = (rows * n_pts + np.sort(np.where(in_tri, verts, n_pts), axis=1))[
-        np.sort(~in_tri, axis=1) == 0
-    ]
-    ri, rj = np.divmod(ring_keys, n_pts)
-    keys = _sorted_unique(np.concatenate([ring_keys, rj * n_pts + ri]))
+    ring_cols = np.sort(np.where(in_tri, verts, n_pts), axis=1)
+    ring_cols = ring_cols[ring_cols < n_pts]
+    ring_ptr = np.concatenate([[0], np.cumsum(in_tri.sum(axis=1))])
+    ring_keys = np.repeat(rows[:, 0] * n_pts, np.diff(ring_ptr)) + ring_cols
+    # The union with the reverse entries by a CSR transpose and sum (linear; sorting the keys
+    # took twice as long at 1M points).
+    ring_set = sp.csr_matrix((np.ones(ring_cols.size), ring_cols, ring_ptr), (n_pts, n_pts))
+    both = (ring_set + ring_set.T).tocsr()
+    keys = np.repeat(rows[:, 0] * n_pts, np.diff(both.indptr)) + both.indices
     # Triangle t of a ring spans its vertices t and positions[..., 1] (the next one).
     ends = [verts[:, : mask.shape[1]][mask], np.take_along_axis(verts, positions[:, :, 1], 1)[mask]]
     opp_keys = ends[0] * n_pts + ends[1]

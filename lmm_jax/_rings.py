@@ -57,6 +57,7 @@ import itertools
 import math
 import os
 import sys
+import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -312,6 +313,9 @@ def _in_blocks(fn, n_rows: int, *arrays, widths=None) -> list:
 
 
 _POOLS: dict = {}
+_POOLS_LOCK = threading.Lock()
+if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's threads
+    os.register_at_fork(after_in_child=_POOLS.clear)
 
 
 def _pool(name: str, workers: int) -> ThreadPoolExecutor:
@@ -319,9 +323,11 @@ def _pool(name: str, workers: int) -> ThreadPoolExecutor:
     malloc arena, and their freed memory would not be reused: at 100k points the peak RSS
     after three calls was 1040 MiB instead of 841. Tasks must not wait on tasks of the same
     pool (``fn`` of :func:`_in_blocks` does not call it)."""
-    if (name, workers) not in _POOLS:
-        _POOLS[name, workers] = ThreadPoolExecutor(workers, thread_name_prefix=f"lmm_jax_{name}")
-    return _POOLS[name, workers]
+    with _POOLS_LOCK:
+        if (name, workers) not in _POOLS:
+            prefix = f"lmm_jax_{name}"
+            _POOLS[name, workers] = ThreadPoolExecutor(workers, thread_name_prefix=prefix)
+        return _POOLS[name, workers]
 
 
 # --------------------------------------------------------------------------------------------

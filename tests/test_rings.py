@@ -347,3 +347,35 @@ def test_blocks_and_threads_do_not_change_the_rings(monkeypatch):
     fields = ("triangles", "triangle_slots", "neighbors", "twin", "opposite", "repairs", "k", "knn")
     for name in fields:
         np.testing.assert_array_equal(getattr(blocks, name), getattr(whole, name), err_msg=name)
+
+
+@pytest.mark.skipif(not hasattr(__import__("os"), "fork"), reason="needs os.fork")
+def test_row_blocks_run_in_a_forked_child():
+    # The block threads are kept for the process; a child forked after they ran has none of
+    # them and must start its own (before that was handled, the child hung). The child runs
+    # the host block machinery only: JAX itself is not fork-safe.
+    import multiprocessing
+    import warnings
+
+    from lmm_jax import _rings
+
+    rows = np.arange(4 * _rings._BLOCK)
+    assert len(_rings._in_blocks(lambda r: r.sum(), rows.size, rows)) > 1  # threads used
+    ctx = multiprocessing.get_context("fork")
+    queue = ctx.Queue()
+    with warnings.catch_warnings():  # JAX warns about fork
+        warnings.simplefilter("ignore", RuntimeWarning)
+        child = ctx.Process(target=_block_sum_into, args=(rows, queue))
+        child.start()
+    child.join(60)
+    alive = child.is_alive()
+    if alive:
+        child.kill()
+    assert not alive and child.exitcode == 0
+    assert queue.get(timeout=10) == rows.sum()
+
+
+def _block_sum_into(rows, queue):
+    from lmm_jax import _rings
+
+    queue.put(int(sum(_rings._in_blocks(lambda r: r.sum(), rows.size, rows))))

@@ -314,8 +314,18 @@ def _in_blocks(fn, n_rows: int, *arrays, widths=None) -> list:
 
 _POOLS: dict = {}
 _POOLS_LOCK = threading.Lock()
-if hasattr(os, "register_at_fork"):  # a forked child has none of the parent's threads
-    os.register_at_fork(after_in_child=_POOLS.clear)
+
+
+def _forget_pools() -> None:
+    # A forked child has none of the parent's threads (its pools would never run a task),
+    # and the lock may have been held by one of them.
+    global _POOLS_LOCK
+    _POOLS.clear()
+    _POOLS_LOCK = threading.Lock()
+
+
+if hasattr(os, "register_at_fork"):
+    os.register_at_fork(after_in_child=_forget_pools)
 
 
 def _pool(name: str, workers: int) -> ThreadPoolExecutor:

@@ -1195,7 +1195,9 @@ def _pattern(verts, in_tri, mask, positions):
     # 0.12 s against 0.45 s for sorting the keys.
     ring_set = sp.csr_matrix((np.ones(ring_cols.size), ring_cols, ring_ptr), (n_pts, n_pts))
     both = (ring_set + ring_set.T).tocsr()
-    keys = np.repeat(rows[:, 0] * n_pts, np.diff(both.indptr)) + both.indices
+    indptr, col = both.indptr.astype(np.int64), both.indices.astype(np.int64)
+    row = np.repeat(rows[:, 0], np.diff(indptr))
+    keys = row * n_pts + col
     # Triangle t of a ring spans its vertices t and positions[..., 1] (the next one).
     ends = [verts[:, : mask.shape[1]][mask], np.take_along_axis(verts, positions[:, :, 1], 1)[mask]]
     opp_keys = ends[0] * n_pts + ends[1]
@@ -1206,9 +1208,9 @@ def _pattern(verts, in_tri, mask, positions):
         extra = _sorted_unique(np.concatenate([missing, mk * n_pts + mj]))
         keys = np.insert(keys, np.searchsorted(keys, extra), extra)
         where += np.searchsorted(extra, opp_keys)  # the keys inserted before each
-    row, col = np.divmod(keys, n_pts)
-    counts = np.bincount(row, minlength=n_pts)
-    indptr = np.concatenate([[0], np.cumsum(counts)])
+        row, col = np.divmod(keys, n_pts)
+        indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=n_pts))])
+    counts = np.diff(indptr)
     slot = np.arange(keys.size) - indptr[row]
     width = max(int(counts.max()), 1)
     neighbors = np.tile(rows, (1, width))

@@ -739,53 +739,63 @@ def _graham(zx, zy, alive, pri, pri_centre):
     """
     width, m = zx.shape
     cols = np.arange(m)
-    x, y, p, alive_flat = zx.reshape(-1), zy.reshape(-1), pri.reshape(-1), alive.reshape(-1)
     far = np.argmax(np.where(alive, zx * zx + zy * zy, -1.0), axis=0)
-    hull = np.zeros((width, m), np.int64)  # flat indices slot * m + ring while scanning
-    flat_hull = hull.reshape(-1)
-    hull[0] = far * m + cols
+    # The slots rotated to start at the farthest image, so that step s of the scan reads row
+    # s of these for every ring. The stack keeps the images' coordinates and squared radii
+    # beside their slots: the test then gathers them once, not through the slot. Both cut the
+    # NumPy calls of a test by a third, and with them the GIL's hand-overs between threads.
+    src = (far + np.arange(width)[:, None]) % width * m + cols
+    x, y, live = zx.take(src), zy.take(src), alive.take(src)
+    r2 = x * x + y * y
+    stack = np.zeros((3, width, m))  # x, y and r2 of each stack entry
+    sx, sy, sr = (s.reshape(-1) for s in stack)
+    slots = np.zeros((width, m), np.int64)  # the rotated slot of each stack entry
+    ss = slots.reshape(-1)
+    sx[:m], sy[:m], sr[:m] = x[0], y[0], r2[0]
     top = np.zeros(m, np.int64)
     tie = np.zeros(m, bool)
+    p_flat = pri.take(src).reshape(-1)
 
-    def pop(rows, c, floor):
+    def pop(rows, step, floor):
         # Pop the stack tops of ``rows`` while they lie inside the triangle (origin, the
-        # vertex below, the image c), keeping at least ``floor`` + 1 vertices.
+        # vertex below, the image at ``step``), keeping at least ``floor`` + 1 vertices.
+        xs, ys, rs = x[step], y[step], r2[step]
         while rows.size:
-            b = flat_hull[top[rows] * m + rows]
-            a = flat_hull[(top[rows] - 1) * m + rows]
-            xa, ya, xb, yb, xc, yc = x[a], y[a], x[b], y[b], x[c], y[c]
+            b = top[rows] * m + rows
+            a = b - m
+            xa, ya, xb, yb, xc, yc = sx[a], sy[a], sx[b], sy[b], xs[rows], ys[rows]
             ux, uy, vx, vy = xb - xa, yb - ya, xc - xb, yc - yb
             turn = ux * vy - uy * vx
             is_tie = turn * turn <= _TIE_TOL**2 * (ux * ux + uy * uy) * (vx * vx + vy * vy)
             # The angle from a to c (through b) is below pi - tol: positive sine, and not a
             # sine within tol of zero on the far side.
             sin_ac, cos_ac = xa * yc - ya * xc, xa * xc + ya * yc
-            narrow = (sin_ac > 0) & (
-                (cos_ac > 0)
-                | (sin_ac * sin_ac > _GAP_TOL**2 * (xa * xa + ya * ya) * (xc * xc + yc * yc))
-            )
-            # The global rule: keep b iff the highest index among centre, a, b, c is the
-            # centre or b.
-            keep_tie = np.maximum(p[b], pri_centre[rows]) > np.maximum(p[a], p[c])
-            tie[rows[narrow & is_tie]] = True
-            remove = narrow & np.where(is_tie, ~keep_tie, turn < 0)
-            rows, c = rows[remove], c[remove]
+            far_side = sin_ac * sin_ac > _GAP_TOL**2 * sr[a] * rs[rows]
+            narrow = (sin_ac > 0) & ((cos_ac > 0) | far_side)
+            remove = narrow & (turn < 0)
+            decide = narrow & is_tie
+            if decide.any():
+                # The global rule: keep b iff the highest index among centre, a, b, c is the
+                # centre or b.
+                d = np.flatnonzero(decide)
+                r = rows[d]
+                pa, pb = p_flat[ss[a[d]] * m + r], p_flat[ss[b[d]] * m + r]
+                remove[d] = np.maximum(pb, pri_centre[r]) <= np.maximum(pa, p_flat[step * m + r])
+                tie[r] = True
+            rows = rows[remove]
             top[rows] -= 1
-            more = top[rows] > floor
-            rows, c = rows[more], c[more]
+            rows = rows[top[rows] > floor]
 
     for step in range(1, width):
-        c = (far + step) % width * m + cols
-        ok = alive_flat[c]
-        rows = np.flatnonzero(ok & (top >= 1))
-        pop(rows, c[rows], 0)
+        ok = live[step]
+        pop(np.flatnonzero(ok & (top >= 1)), step, 0)
         rows = np.flatnonzero(ok)
         top[rows] += 1
-        flat_hull[top[rows] * m + rows] = c[rows]
-    rows = np.flatnonzero(top >= 2)  # close the loop back to the farthest image
-    pop(rows, hull[0, rows], 1)
+        at = top[rows] * m + rows
+        sx[at], sy[at], sr[at], ss[at] = x[step][rows], y[step][rows], r2[step][rows], step
+    pop(np.flatnonzero(top >= 2), 0, 1)  # close the loop back to the farthest image
     count = np.where(alive.any(axis=0), top + 1, 0)
-    return hull // m, count, tie
+    return (slots + far) % width, count, tie
 
 
 def _tangent_coords(points, frames, centres, nbr):
@@ -1186,48 +1196,52 @@ def _pattern(verts, in_tri, mask, positions):
     """
     n_pts = verts.shape[0]
     rows = np.arange(n_pts, dtype=np.int64)[:, None]
-    # Each ring lists distinct vertices, so sorting within rows sorts the keys.
-    ring_cols = np.sort(np.where(in_tri, verts, n_pts), axis=1)
-    ring_cols = ring_cols[ring_cols < n_pts]
+    shape = (n_pts, n_pts)
+    # The ring entries and their reverse, as CSR with sorted rows, by linear transposes (a
+    # transpose lists each row's columns in order): at 1M points 0.12 s against 0.45 s for
+    # sorting keys, and no sort within the rows of the lists.
     ring_ptr = np.concatenate([[0], np.cumsum(in_tri.sum(axis=1))])
-    ring_keys = np.repeat(rows[:, 0] * n_pts, np.diff(ring_ptr)) + ring_cols
-    # The union with the reverse entries by a CSR transpose and sum, linear: at 1M points
-    # 0.12 s against 0.45 s for sorting the keys.
-    ring_set = sp.csr_matrix((np.ones(ring_cols.size), ring_cols, ring_ptr), (n_pts, n_pts))
-    both = (ring_set + ring_set.T).tocsr()
+    ring = sp.csr_array((np.ones(ring_ptr[-1]), verts[in_tri], ring_ptr), shape)
+    reverse = ring.T.tocsr()
+    both = reverse + reverse.T.tocsr()
+
+    def numbered(indptr, col):  # each entry's number + 1, to look entries up (0: absent)
+        return sp.csr_array((np.arange(1, col.size + 1), col, indptr), shape)
+
     indptr, col = both.indptr.astype(np.int64), both.indices.astype(np.int64)
-    row = np.repeat(rows[:, 0], np.diff(indptr))
-    keys = row * n_pts + col
+    numbers = numbered(indptr, col)
     # Triangle t of a ring spans its vertices t and positions[..., 1] (the next one).
     ends = [verts[:, : mask.shape[1]][mask], np.take_along_axis(verts, positions[:, :, 1], 1)[mask]]
-    opp_keys = ends[0] * n_pts + ends[1]
-    where = np.searchsorted(keys, opp_keys)
-    missing = opp_keys[keys[np.minimum(where, keys.size - 1)] != opp_keys]
-    if missing.size:  # the set is symmetric, so (k, j) is missing too
+    where = numbers[ends[0], ends[1]] - 1
+    if (where < 0).any():  # the set is symmetric, so (k, j) is missing too
+        keys = np.repeat(rows[:, 0], np.diff(indptr)) * n_pts + col
+        missing = ends[0][where < 0] * n_pts + ends[1][where < 0]
         mj, mk = np.divmod(missing, n_pts)
         extra = _sorted_unique(np.concatenate([missing, mk * n_pts + mj]))
         keys = np.insert(keys, np.searchsorted(keys, extra), extra)
-        where += np.searchsorted(extra, opp_keys)  # the keys inserted before each
         row, col = np.divmod(keys, n_pts)
         indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=n_pts))])
+        numbers = numbered(indptr, col)
+        where = numbers[ends[0], ends[1]] - 1
     counts = np.diff(indptr)
-    slot = np.arange(keys.size) - indptr[row]
+    row = np.repeat(rows[:, 0], counts)
+    slot = np.arange(col.size) - indptr[row]
     width = max(int(counts.max()), 1)
+    entry = row * width + slot
     neighbors = np.tile(rows, (1, width))
-    neighbors[row, slot] = col
+    neighbors.reshape(-1)[entry] = col
     nmask = np.zeros((n_pts, width), bool)
-    nmask[row, slot] = True
+    nmask.reshape(-1)[entry] = True
     twin = np.arange(n_pts * width).reshape(n_pts, width)
     # The pattern is symmetric, so its transpose, as CSR, lists the same entries in the same
     # order; with the entry numbers as values, it gives each entry the number of its twin
     # (3x faster than searching the keys at 100k points).
-    numbers = sp.csr_matrix((np.arange(keys.size), col, indptr), shape=(n_pts, n_pts))
-    twin[row, slot] = col * width + slot[numbers.T.tocsr().data]
+    twin.reshape(-1)[entry] = col * width + slot[numbers.T.tocsr().data - 1]
+    # The ring entries, looked up in the pattern.
     in_ring = np.zeros((n_pts, width), bool)
-    r = np.searchsorted(keys, ring_keys)
-    in_ring[row[r], slot[r]] = True
     vert_slot = np.zeros(verts.shape, np.int64)
-    vert_slot[in_tri] = slot[np.searchsorted(keys, (rows * n_pts + verts)[in_tri])]
+    vert_slot[in_tri] = ring_slot = slot[numbers[np.nonzero(in_tri)[0], verts[in_tri]] - 1]
+    in_ring[np.nonzero(in_tri)[0], ring_slot] = True
     opposite = np.broadcast_to(rows * width, mask.shape).copy()  # padding: the row's slot 0
     opposite[mask] = ends[0] * width + slot[where]
     return neighbors, nmask, twin, in_ring, vert_slot, opposite

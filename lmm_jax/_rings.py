@@ -506,9 +506,11 @@ def _orient_rings(
     votes decided against the propagated signs.
     """
     n_pts = points.shape[0]
-    t = tris[mask].astype(np.int64, copy=False)  # (E, 3) with the owner first
-    owner = t[:, 0]
-    t0, t1, t2 = t.T  # the sorted triple by columns (3x faster than np.sort by rows)
+    # The triangles (E,) by columns, with the owner first: the masks of the columns are 2.5x
+    # faster than tris[mask] at 100k points, and the sorted triple by columns 3x faster than
+    # np.sort by rows.
+    t0, t1, t2 = (tris[:, :, c][mask].astype(np.int64, copy=False) for c in range(3))
+    owner = t0
     small, large = np.minimum(np.minimum(t0, t1), t2), np.maximum(np.maximum(t0, t1), t2)
     inversions = (t0 > t1).astype(int) + (t0 > t2) + (t1 > t2)
     parity = 1 - 2 * (inversions % 2)  # +1 when (i, j, k) is a rotation of the sorted triple
@@ -530,17 +532,18 @@ def _orient_rings(
     pa = np.repeat(np.arange(n_pts), np.diff(pairs.indptr))
     pb = pairs.indices.astype(np.int64)
     pair_key = pa * n_pts + pb  # sorted
-    n_comp, labels = csgraph.connected_components(
-        sp.coo_matrix((shared, (pa, pb)), shape=(n_pts, n_pts)), directed=False
-    )
+    n_comp, labels = csgraph.connected_components(pairs, directed=False)  # no entry is 0
     _, roots = np.unique(labels, return_index=True)
     edge_rel = np.where(agree < 0, -1.0, 1.0)  # relative sign of each pair, by pair_key
 
-    def signs(tree_rows, tree_cols):
-        # A super-root joined to one point per component makes the forest a single tree.
-        r = np.concatenate([tree_rows, np.full(n_comp, n_pts)])
-        c = np.concatenate([tree_cols, roots])
-        full = sp.coo_matrix((np.ones(r.size), (r, c)), shape=(n_pts + 1, n_pts + 1)).tocsr()
+    def signs(tree):
+        # A super-root joined to one point per component makes the forest a single tree: a
+        # last row of the CSR ``tree`` (N, N).
+        indptr = np.concatenate([tree.indptr, [tree.indptr[-1] + n_comp]])
+        full = sp.csr_matrix(
+            (np.ones(indptr[-1]), np.concatenate([tree.indices, roots]), indptr),
+            shape=(n_pts + 1, n_pts + 1),
+        )
         _, pred = csgraph.breadth_first_order(full, n_pts, directed=False, return_predecessors=True)
         pred[n_pts] = n_pts
         sign = np.ones(n_pts + 1)
@@ -556,14 +559,13 @@ def _orient_rings(
     # tree of the whole graph first. Otherwise trust pairs by how well they agree: the minimum
     # spanning tree prefers pairs sharing two triangles listed alike over pairs sharing one,
     # those over pairs that disagree, and flat rings over folded ones.
-    sign, bad = signs(pa, pb)
+    sign, bad = signs(pairs)
     if bad.any():
         flatness = _ring_flatness(points, tris, mask)
         weight = np.where(np.abs(agree) < shared, 3.0, np.where(shared >= 2, 1.0, 2.0))
         weight = weight + 4.0 * (2.0 - flatness[pa] - flatness[pb])
-        graph = sp.coo_matrix((weight, (pa, pb)), shape=(n_pts, n_pts)).tocsr()
-        tree = csgraph.minimum_spanning_tree(graph).tocoo()
-        sign, bad = signs(tree.row, tree.col)
+        graph = sp.csr_matrix((weight, pairs.indices, pairs.indptr), shape=(n_pts, n_pts))
+        sign, bad = signs(csgraph.minimum_spanning_tree(graph))
     if frames_oriented and np.count_nonzero(rel < 0) <= np.count_nonzero(bad):
         sign, bad = np.ones(n_pts), rel < 0
     voted = np.zeros(n_pts, bool)
@@ -1183,7 +1185,8 @@ def _sorted_unique(keys: np.ndarray) -> np.ndarray:
 
 def _pattern(verts, in_tri, mask, positions):
     """The union neighbour pattern, twins, ring membership, the slot of each ring vertex and
-    the entry of the edge opposite the centre of each ring triangle.
+    the entry of the edge opposite the centre of each ring triangle, and the number of
+    connected components of the pattern.
 
     ``verts`` ``(N, R)`` are the ring vertex lists, ``in_tri`` marks the entries that are in
     a ring triangle, and ``mask`` and ``positions`` (from :func:`_triangles_from_rings`) give
@@ -1244,7 +1247,8 @@ def _pattern(verts, in_tri, mask, positions):
     in_ring[np.nonzero(in_tri)[0], ring_slot] = True
     opposite = np.broadcast_to(rows * width, mask.shape).copy()  # padding: the row's slot 0
     opposite[mask] = ends[0] * width + slot[where]
-    return neighbors, nmask, twin, in_ring, vert_slot, opposite
+    n_components = csgraph.connected_components(numbers, directed=False)[0]  # no entry is 0
+    return neighbors, nmask, twin, in_ring, vert_slot, opposite, n_components
 
 
 def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.ndarray:
@@ -1600,10 +1604,7 @@ def build_rings(
             again = assemble(always_vote=vote)
             verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
-    neighbors, nmask = pattern[:2]
-    owner = np.broadcast_to(np.arange(n_pts)[:, None], nmask.shape)[nmask]
-    ring_graph = sp.coo_matrix((np.ones(owner.size), (owner, neighbors[nmask])), (n_pts, n_pts))
-    n_components = csgraph.connected_components(ring_graph, directed=False)[0]
+    *pattern, n_components = pattern
     repairs = (
         tie * REPAIR_TIE
         + (~certified & ~is_open) * REPAIR_UNCERTIFIED

@@ -1143,21 +1143,21 @@ def _triangle_block(centre, verts, mask, nxt, dtype):
     return tris
 
 
-def _triangles_from_rings(verts, count, is_open, dtype=np.int64):
-    """Ring vertex lists ``(N, R)`` to triangles ``(N, T, 3)`` of ``dtype``, their mask and,
-    for each triangle, the positions of its ``j`` and ``k`` in the vertex list ``(N, T, 2)``."""
+def _triangles_from_rings(verts, count, is_open):
+    """Ring vertex lists ``(N, R)`` to triangles ``(N, T, 3)`` (int64) and their mask."""
     n_pts, width = verts.shape
     ar = np.arange(width)
     n_tri = np.where(is_open, np.maximum(count - 1, 0), count)
     t = max(int(n_tri.max()), 1)
     mask = ar[None, :t] < n_tri[:, None]
-    nxt = np.where(ar[:t] + 1 < count[:, None], ar[:t] + 1, 0)
-    # In row blocks: their temporaries stay in cache.
-    block = lambda *a: _triangle_block(*a, dtype)  # noqa: E731
-    tris = np.concatenate(_in_blocks(block, n_pts, np.arange(n_pts), verts, mask, nxt))
-    positions = np.empty((n_pts, t, 2), np.int64)
-    positions[:, :, 0], positions[:, :, 1] = ar[:t], nxt
-    return tris, mask, positions
+    tris = np.empty((n_pts, t, 3), np.int64)
+
+    def block(rows):  # in row blocks: their temporaries stay in cache
+        nxt = np.where(ar[:t] + 1 < count[rows, None], ar[:t] + 1, 0)
+        tris[rows] = _triangle_block(rows, verts[rows], mask[rows], nxt, np.int64)
+
+    _in_blocks(block, n_pts, np.arange(n_pts))
+    return tris, mask
 
 
 def _outward(points, normal, flip, labels):
@@ -1183,14 +1183,14 @@ def _sorted_unique(keys: np.ndarray) -> np.ndarray:
     return keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
 
 
-def _pattern(verts, in_tri, mask, positions):
+def _pattern(verts, in_tri, mask, tris):
     """The union neighbour pattern, twins, ring membership, the slot of each ring vertex and
     the entry of the edge opposite the centre of each ring triangle, and the number of
     connected components of the pattern.
 
     ``verts`` ``(N, R)`` are the ring vertex lists, ``in_tri`` marks the entries that are in
-    a ring triangle, and ``mask`` and ``positions`` (from :func:`_triangles_from_rings`) give
-    the triangles. Besides the ring edges both ways, the pattern holds the edge ``(j, k)``
+    a ring triangle, and ``tris`` and ``mask`` (from :func:`_triangles_from_rings`) are the
+    triangles. Besides the ring edges both ways, the pattern holds the edge ``(j, k)``
     opposite the centre of every ring triangle ``(i, j, k)``, so that the element stiffness
     can couple it; on a consistent mesh it is a ring edge already. Only the sets of ring
     vertices and triangles matter, not their orientation, so this runs while the rings are
@@ -1213,8 +1213,7 @@ def _pattern(verts, in_tri, mask, positions):
 
     indptr, col = both.indptr.astype(np.int64), both.indices.astype(np.int64)
     numbers = numbered(indptr, col)
-    # Triangle t of a ring spans its vertices t and positions[..., 1] (the next one).
-    ends = [verts[:, : mask.shape[1]][mask], np.take_along_axis(verts, positions[:, :, 1], 1)[mask]]
+    ends = [tris[:, :, 1][mask], tris[:, :, 2][mask]]  # of the edge opposite the centre
     where = numbers[ends[0], ends[1]] - 1
     if (where < 0).any():  # the set is symmetric, so (k, j) is missing too
         keys = np.repeat(rows[:, 0], np.diff(indptr)) * n_pts + col
@@ -1273,7 +1272,7 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     # every component) also tell the far face of a thin part: rebuild the rings that reach a
     # vertex facing away, without such candidates. Other rings cannot change (dropping points
     # that are not ring vertices keeps the hull), and a ring that would open keeps its form.
-    tris, mask, _ = _triangles_from_rings(ring[0], ring[1], ring[2])
+    tris, mask = _triangles_from_rings(ring[0], ring[1], ring[2])
     flip, _, labels, _ = _orient_rings(pts, tris, mask)
     flipped = np.bincount(labels, weights=flip) / np.bincount(labels)
     if np.any(np.minimum(flipped, 1 - flipped) > 0.01):
@@ -1315,7 +1314,7 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
         return redo
     frames[redo] = _normal_frames(unit[redo])
     out = rebuild(redo, unit, _FACING_RINGS, exterior=True)
-    new_tris, new_mask, _ = _triangles_from_rings(out[0], out[1], out[2])
+    new_tris, new_mask = _triangles_from_rings(out[0], out[1], out[2])
     new_tris[:, :, 0] = redo[:, None]  # the centres: the rows of ``out`` are ``redo``
     old_area = np.linalg.norm(_triangle_normals(pts, tris[redo], mask[redo]), axis=2).sum(1)
     new_area = np.linalg.norm(_triangle_normals(pts, new_tris, new_mask), axis=2).sum(1)
@@ -1564,13 +1563,12 @@ def build_rings(
     def assemble(always_vote=False):
         verts = ring[0][:, : max(int(ring[1].max()), 1)]
         count, is_open = ring[1], ring[2]
-        # The mask and the list positions depend on the counts only, so they hold after
-        # reversal.
-        tris, mask, positions = _triangles_from_rings(verts, count, is_open)
+        # The mask depends on the counts only, so it holds after reversal.
+        tris, mask = _triangles_from_rings(verts, count, is_open)
         in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
         # NumPy's sorts and gathers release the GIL: the pattern, which depends on the sets of
         # ring vertices only, is built on another core meanwhile.
-        pattern = _pool("pattern", 1).submit(_pattern, verts, in_tri, mask, positions)
+        pattern = _pool("pattern", 1).submit(_pattern, verts, in_tri, mask, tris)
         normal = _ring_normals(pts, tris) if dim == 3 else None
         flip, conflict, labels, voted = _orient_rings(
             pts,
@@ -1582,9 +1580,9 @@ def build_rings(
         )
         if dim == 3:
             flip ^= _outward(pts, normal, flip, labels)[labels]
-        return verts, tris, mask, positions, normal, flip, conflict, voted, pattern.result()
+        return verts, tris, mask, normal, flip, conflict, voted, pattern.result()
 
-    verts, tris, mask, positions, normal, flip, conflict, voted, pattern = assemble()
+    verts, tris, mask, normal, flip, conflict, voted, pattern = assemble()
     if dim == 3 and normals is None:
         # Passes that use the oriented ring normals. The rebuilt rings can agree on a
         # consistent orientation that has a part inside out (two faces bridged by the rings
@@ -1596,13 +1594,13 @@ def build_rings(
                 break
             retried[rebuilt] |= REPAIR_FACING
             again = assemble(always_vote=vote)
-            verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
+            verts, tris, mask, normal, flip, conflict, voted, pattern = again
         spacing = dist[:, 1:7].mean(axis=1)  # the k-d tree's distances, in leaf order
         rebuilt = _retry_uncertain(pts, frames, ring, near, spacing, normal, flip, rebuild)
         if rebuilt.size:
             retried[rebuilt] |= REPAIR_NEIGHBOR_FRAME
             again = assemble(always_vote=vote)
-            verts, tris, mask, positions, normal, flip, conflict, voted, pattern = again
+            verts, tris, mask, normal, flip, conflict, voted, pattern = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
     *pattern, n_components = pattern
     repairs = (

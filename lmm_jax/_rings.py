@@ -1215,16 +1215,19 @@ def _pattern(verts, in_tri, mask, tris):
     numbers = numbered(indptr, col)
     ends = [tris[:, :, 1][mask], tris[:, :, 2][mask]]  # of the edge opposite the centre
     where = numbers[ends[0], ends[1]] - 1
-    if (where < 0).any():  # the set is symmetric, so (k, j) is missing too
+    absent = where < 0
+    if absent.any():  # the set is symmetric, so (k, j) is missing too
+        opp = ends[0] * n_pts + ends[1]
+        mj, mk = ends[0][absent], ends[1][absent]
+        extra = _sorted_unique(np.concatenate([opp[absent], mk * n_pts + mj]))
         keys = np.repeat(rows[:, 0], np.diff(indptr)) * n_pts + col
-        missing = ends[0][where < 0] * n_pts + ends[1][where < 0]
-        mj, mk = np.divmod(missing, n_pts)
-        extra = _sorted_unique(np.concatenate([missing, mk * n_pts + mj]))
-        keys = np.insert(keys, np.searchsorted(keys, extra), extra)
-        row, col = np.divmod(keys, n_pts)
-        indptr = np.concatenate([[0], np.cumsum(np.bincount(row, minlength=n_pts))])
+        col = np.insert(col, np.searchsorted(keys, extra), extra % n_pts)
+        indptr = indptr + np.searchsorted(extra // n_pts, np.arange(n_pts + 1))
         numbers = numbered(indptr, col)
-        where = numbers[ends[0], ends[1]] - 1
+        # Entries move by the number of those inserted before them.
+        shift = np.searchsorted(extra, opp)
+        where += shift
+        where[absent] = np.searchsorted(keys, opp[absent]) + shift[absent]
     counts = np.diff(indptr)
     row = np.repeat(rows[:, 0], counts)
     slot = np.arange(col.size) - indptr[row]
@@ -1242,11 +1245,14 @@ def _pattern(verts, in_tri, mask, tris):
     # The ring entries, looked up in the pattern.
     in_ring = np.zeros((n_pts, width), bool)
     vert_slot = np.zeros(verts.shape, np.int64)
-    vert_slot[in_tri] = ring_slot = slot[numbers[np.nonzero(in_tri)[0], verts[in_tri]] - 1]
-    in_ring[np.nonzero(in_tri)[0], ring_slot] = True
+    ring_row = np.nonzero(in_tri)[0]
+    vert_slot[in_tri] = ring_slot = slot[numbers[ring_row, verts[in_tri]] - 1]
+    in_ring[ring_row, ring_slot] = True
     opposite = np.broadcast_to(rows * width, mask.shape).copy()  # padding: the row's slot 0
     opposite[mask] = ends[0] * width + slot[where]
-    n_components = csgraph.connected_components(numbers, directed=False)[0]  # no entry is 0
+    # Strong components of the symmetric pattern (no entry is 0) are its components, found
+    # without the transpose that directed=False takes (half the time).
+    n_components = csgraph.connected_components(numbers, connection="strong")[0]
     return neighbors, nmask, twin, in_ring, vert_slot, opposite, n_components
 
 

@@ -1132,6 +1132,11 @@ def _replace_rows(ring: list, rows: np.ndarray, out, keep: np.ndarray) -> np.nda
 # Assembly
 
 
+def _along_rows(a: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``np.take_along_axis(a, idx, axis=1)`` for 2-D arrays, by one flat gather (3x faster)."""
+    return np.take(a, np.arange(a.shape[0])[:, None] * a.shape[1] + idx)
+
+
 def _triangle_block(centre, verts, mask, nxt, dtype):
     """Triangles ``(M, T, 3)`` of ``dtype`` of the rings of ``centre`` ``(M,)`` with vertex
     lists ``verts`` ``(M, R)``: ``(centre, verts[t], verts[nxt[t]])`` where ``mask`` ``(M, T)``,
@@ -1139,7 +1144,7 @@ def _triangle_block(centre, verts, mask, nxt, dtype):
     tris = np.empty(mask.shape + (3,), dtype)
     tris[:, :, 0] = centre[:, None]
     tris[:, :, 1] = np.where(mask, verts[:, : mask.shape[1]], centre[:, None])
-    tris[:, :, 2] = np.where(mask, np.take_along_axis(verts, nxt, axis=1), centre[:, None])
+    tris[:, :, 2] = np.where(mask, _along_rows(verts, nxt), centre[:, None])
     return tris
 
 
@@ -1412,25 +1417,29 @@ def _caller_order(order, inv, verts, count, flip, mask, pattern):
         "opposite": np.empty((n_pts, n_tri), np.int32),
         "in_ring": in_ring[inv],
     }
-    ar, t = np.arange(verts.shape[1]), np.arange(n_tri)
+    n_ring = verts.shape[1]
+    ar, t = np.arange(n_ring), np.arange(n_tri)
+    # Rows gathered and reordered at once, through flat indices.
+    flat_verts, flat_slot = np.ravel(verts), vert_slot.reshape(-1)
+    flat_opposite = opposite.reshape(-1)
 
     def block(rows):
         at, leaf = slice(rows[0], rows[-1] + 1), inv[rows]
         c, f, m = count[leaf][:, None], flip[leaf][:, None], mask[leaf]
-        reverse = np.where(f & (ar < c), c - 1 - ar, ar)
-        v = np.take_along_axis(verts[leaf], reverse, axis=1)
+        reverse = leaf[:, None] * n_ring + np.where(f & (ar < c), c - 1 - ar, ar)
+        v = flat_verts.take(reverse)
         nxt = np.where(t + 1 < c, t + 1, 0)  # the ring triangle t is (i, v[t], v[nxt[t]])
         tris = _triangle_block(rows, np.where(v >= 0, order[v], -1), m, nxt, np.int32)
         out["triangles"][at] = tris
-        slots = np.take_along_axis(vert_slot[leaf], reverse, axis=1)
+        slots = flat_slot.take(reverse)
         out["triangle_slots"][at, :, 0] = slots[:, :n_tri] * m
-        out["triangle_slots"][at, :, 1] = np.take_along_axis(slots, nxt, axis=1) * m
+        out["triangle_slots"][at, :, 1] = _along_rows(slots, nxt) * m
         # Reversing a list of c vertices turns the former triangle (i, a, b) at (c - 2 - t)
         # mod c into (i, b, a) at t: its opposite entry is the twin of (a, b).
         turned = f & m
         old_t = c - 2 - t
         old_t = np.where(turned, np.where(old_t < 0, old_t + c, old_t), t)
-        opp = np.take_along_axis(opposite[leaf], old_t, axis=1)
+        opp = flat_opposite.take(leaf[:, None] * n_tri + old_t)
         opp[turned] = flat_twin[opp[turned]]
         # An entry's row is known without dividing: the opposite entry of (i, j, k) is in the
         # row of j (i for padding), and the twin of (i, j) in the row of j (i for padding:

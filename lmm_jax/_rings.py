@@ -929,19 +929,20 @@ def _can_change(points, frames, centres, verts, count, cand, old):
     ax, ay, ca, sa, _ = images(verts)
     qx, qy, cq, sq, on_normal = images(cand)
     ta, tq = np.arctan2(sa, ca), np.arctan2(sq, cq)
-    rows = np.arange(len(centres))[:, None]
     # Angles from the ring's first vertex; the sector of q starts at the last vertex before it.
-    turn_a = np.mod(ta - ta[:, :1], 2 * np.pi)
+    turn_a = _ccw(ta - ta[:, :1])
     turn_a[np.arange(verts.shape[1]) >= count[:, None]] = np.inf
-    turn_q = np.mod(tq - ta[:, :1], 2 * np.pi)
+    turn_q = _ccw(tq - ta[:, :1])
     first = (turn_a[:, :, None] <= turn_q[:, None, :]).sum(axis=1) - 1  # (M, Q)
     second = np.where(first + 1 < count[:, None], first + 1, 0)
-    xa, ya, xb, yb = ax[rows, first], ay[rows, first], ax[rows, second], ay[rows, second]
+    base = np.arange(len(centres))[:, None] * verts.shape[1]
+    first, second = base + first, base + second  # flat indices into (M, R)
+    xa, ya, xb, yb = ax.take(first), ay.take(first), ax.take(second), ay.take(second)
     ex, ey, ux, uy = xb - xa, yb - ya, qx - xa, qy - ya
     turn = ex * uy - ey * ux
     clear = (turn > 0) & (turn * turn > _TIE_TOL**2 * (ex * ex + ey * ey) * (ux * ux + uy * uy))
-    end = np.where(second == 0, 2 * np.pi, turn_a[rows, second])
-    on_ray = (turn_q - turn_a[rows, first] <= _RAY_TOL) | (end - turn_q <= _RAY_TOL)
+    end = np.where(second == base, 2 * np.pi, turn_a.take(second))
+    on_ray = (turn_q - turn_a.take(first) <= _RAY_TOL) | (end - turn_q <= _RAY_TOL)
     can = (cand >= 0) & (~clear | on_ray | on_normal)
     keep_new, keep_old = can.copy(), np.zeros(old.shape, bool)
     row, col = np.nonzero(can)  # about 1.4 of 12 candidates per row on random points

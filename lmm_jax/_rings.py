@@ -964,7 +964,7 @@ def _can_change(points, frames, centres, verts, count, cand, old):
 def _compact(a: np.ndarray) -> np.ndarray:
     """Rows of indices with their -1 padding moved last and the columns of padding only cut."""
     a = np.sort(a, axis=1)[:, ::-1]
-    return a[:, : max(int((a >= 0).sum(axis=1).max()), 1)]
+    return a[:, : max(int((a >= 0).sum(axis=1).max(initial=0)), 1)]
 
 
 def _facing(pts, unit, i, j, cos_min, exterior):
@@ -1107,11 +1107,11 @@ def _adaptive_rings(
         again[some] = np.where(in_ring, -1, again[some])
         # The rings to recompute, by their number of candidates: each block of the ring
         # kernel is then only as wide as its own rows need.
-        nb = _compact(np.concatenate([ring_now, new, again], axis=1))
-        n_cand = (nb >= 0).sum(axis=1)
         changes = np.flatnonzero((new >= 0).any(axis=1) | (again >= 0).any(axis=1))
-        changes = changes[np.argsort(n_cand[changes], kind="stable")]
-        compute, nb, n_cand = rows[changes], nb[changes], n_cand[changes]
+        nb = _compact(np.concatenate([ring_now[changes], new[changes], again[changes]], axis=1))
+        n_cand = (nb >= 0).sum(axis=1)
+        by_width = np.argsort(n_cand, kind="stable")
+        compute, nb, n_cand = rows[changes[by_width]], nb[by_width], n_cand[by_width]
         r_out = d2[:, kk + 1] if kk + 1 < q else np.full(rows.size, np.inf)
 
 
@@ -1635,7 +1635,7 @@ def build_rings(
         boundary=put(is_open[inv]),
         repairs=put(repairs[inv]),
         k=put(k_used[inv].astype(np.int32)),
-        knn=put(order[idx[inv, : kp + 1]].astype(np.int32)),
+        knn=put(order.astype(np.int32)[idx[inv, : kp + 1]]),
         n_points=n_pts,
         dim=dim,
         n_boundary=int(is_open.sum()),

@@ -1577,13 +1577,15 @@ def build_rings(
         retried[tips] |= REPAIR_NEIGHBOR_FRAME
 
     def assemble(always_vote=False):
-        verts = ring[0][:, : max(int(ring[1].max()), 1)]
+        # A copy: the passes below replace rows of ring[0] while the pattern may be read.
+        verts = ring[0][:, : max(int(ring[1].max()), 1)].copy()
         count, is_open = ring[1], ring[2]
         # The mask depends on the counts only, so it holds after reversal.
         tris, mask = _triangles_from_rings(verts, count, is_open)
         in_tri = (np.arange(verts.shape[1]) < count[:, None]) & mask.any(axis=1, keepdims=True)
         # NumPy's sorts and gathers release the GIL: the pattern, which depends on the sets of
-        # ring vertices only, is built on another core meanwhile.
+        # ring vertices only, is built on another core meanwhile (and while the passes below
+        # test the rings; a pattern of rings they then replace is superseded).
         pattern = _pool("pattern", 1).submit(_pattern, verts, in_tri, mask, tris)
         normal = _ring_normals(pts, tris) if dim == 3 else None
         flip, conflict, labels, voted = _orient_rings(
@@ -1596,7 +1598,7 @@ def build_rings(
         )
         if dim == 3:
             flip ^= _outward(pts, normal, flip, labels)[labels]
-        return verts, tris, mask, normal, flip, conflict, voted, pattern.result()
+        return verts, tris, mask, normal, flip, conflict, voted, pattern
 
     verts, tris, mask, normal, flip, conflict, voted, pattern = assemble()
     if dim == 3 and normals is None:
@@ -1618,7 +1620,7 @@ def build_rings(
             again = assemble(always_vote=vote)
             verts, tris, mask, normal, flip, conflict, voted, pattern = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
-    *pattern, n_components = pattern
+    *pattern, n_components = pattern.result()
     repairs = (
         tie * REPAIR_TIE
         + (~certified & ~is_open) * REPAIR_UNCERTIFIED

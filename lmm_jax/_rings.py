@@ -634,81 +634,98 @@ def _ray_votes(
 class _Columns:
     """Triangles binned by square columns along axis ``d``, for the rays of :func:`_ray_votes`.
 
-    Each triangle is in the columns its bounding box meets. Its data are flat arrays in the
-    plane across the axis (origin ``o``, edges ``e1``, ``e2``, inverse determinant; heights
-    ``z``), so that the candidates of many rays are cheap to gather.
+    Each triangle is in the columns its bounding box meets. The entries (column, triangle) are
+    sorted by column, and each carries its triangle's data in the plane across the axis
+    (origin ``ou, ov``, edges ``e1``, ``e2``, inverse determinant; heights ``z``) and its
+    corners, so that the candidates of a ray are one contiguous run of entries: gathering runs
+    instead of scattered triangles made the votes a fifth faster on cheburashka.
     """
 
     points: np.ndarray
-    tris: np.ndarray
     d: int
     plane: tuple[int, int]
     cell: float
     edge: float
-    base: np.ndarray
-    span: np.ndarray
-    key: np.ndarray  # sorted column of each (column, triangle) entry
-    tri_id: np.ndarray
-    flat: tuple  # ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2
+    base: tuple[int, int]
+    span: tuple[int, int]
+    key: np.ndarray  # the sorted column of each entry
+    data: np.ndarray  # (10, C): ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2 by entry
+    corners: np.ndarray  # (3, C): the triangle's points by entry
 
     @classmethod
     def build(cls, points, tris, v, edge: float, d: int) -> _Columns:
         """Columns along axis ``d`` for the triangles ``tris`` (their corners ``v``,
         ``(E, 3, 3)``), of the size of the median ring edge ``edge`` or coarser."""
         a, b = [c for c in range(3) if c != d]
-        ou, ov = v[:, 0, a], v[:, 0, b]
-        e1u, e1v, e2u, e2v = v[:, 1, a] - ou, v[:, 1, b] - ov, v[:, 2, a] - ou, v[:, 2, b] - ov
+        (u0, u1, u2), (w0, w1, w2) = v[:, :, a].T, v[:, :, b].T
+        e1u, e1v, e2u, e2v = u1 - u0, w1 - w0, u2 - u0, w2 - w0
         det = e1u * e2v - e1v * e2u
         crossable = np.flatnonzero(det != 0)  # a ray along the axis cannot cross edge-on ones
         inv_det = np.zeros_like(det)
         inv_det[crossable] = 1.0 / det[crossable]
-        z = v[:, 0, d], v[:, 1, d] - v[:, 0, d], v[:, 2, d] - v[:, 0, d]
+        z0 = v[:, 0, d]
+        # Bounding boxes coordinate by coordinate (3x faster than reducing (E, 3, 2) boxes).
+        cu, cw = [u[crossable] for u in (u0, u1, u2)], [w[crossable] for w in (w0, w1, w2)]
+        box = [np.minimum(np.minimum(x[0], x[1]), x[2]) for x in (cu, cw)]
+        box += [np.maximum(np.maximum(x[0], x[1]), x[2]) for x in (cu, cw)]
         # Columns of the size of a ring edge, coarser if long triangles would each meet many.
         cell = edge
-        box = v[crossable][:, :, [a, b]]
         while True:
-            lo = np.floor(box.min(axis=1) / cell).astype(np.int64)
-            hi = np.floor(box.max(axis=1) / cell).astype(np.int64)
-            per = (hi - lo + 1).prod(axis=1)
+            lo_u, lo_w, hi_u, hi_w = (np.floor(x / cell).astype(np.int64) for x in box)
+            n_u = hi_u - lo_u + 1
+            per = n_u * (hi_w - lo_w + 1)
             if per.sum() <= 16 * len(tris):
                 break
             cell *= 2
-        base, span = lo.min(axis=0), hi.max(axis=0) - lo.min(axis=0) + 1
+        base = int(lo_u.min()), int(lo_w.min())
+        span = int(hi_u.max()) - base[0] + 1, int(hi_w.max()) - base[1] + 1
         entry = np.repeat(np.arange(crossable.size), per)
-        k = np.arange(entry.size) - np.repeat(np.cumsum(per) - per, per)
-        nx = (hi[:, 0] - lo[:, 0] + 1)[entry]
-        col = lo[entry] - base + np.stack([k % nx, k // nx], axis=1)
-        key = col[:, 0] * span[1] + col[:, 1]
-        srt = np.argsort(key, kind="stable")
-        flat = (ou, ov, e1u, e1v, e2u, e2v, inv_det, *z)
+        k_w, k_u = np.divmod(
+            np.arange(entry.size) - np.repeat(np.cumsum(per) - per, per), n_u[entry]
+        )
+        key = (lo_u[entry] - base[0] + k_u) * span[1] + (lo_w[entry] - base[1] + k_w)
+        srt = np.argsort(key)  # the order within a column does not matter
+        tri = crossable[entry[srt]]
+        flat = np.stack([u0, w0, e1u, e1v, e2u, e2v, inv_det, z0, v[:, 1, d] - z0, v[:, 2, d] - z0])
         return cls(
-            points, tris, d, (a, b), cell, edge, base, span, key[srt], crossable[entry[srt]], flat
+            points,
+            d,
+            (a, b),
+            cell,
+            edge,
+            base,
+            span,
+            key[srt],
+            flat.take(tri, axis=1),
+            tris.T.take(tri, axis=1),
         )
 
     def votes(self, rows: np.ndarray) -> np.ndarray:
         """+1 / -1 / 0 for the rays from ``rows`` along the axis: outside above and inside
         below / the reverse / neither."""
-        (a, b), (ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2) = self.plane, self.flat
+        (a, b), span = self.plane, self.span
         q = self.points[rows]
-        qc = np.floor(q[:, [a, b]] / self.cell).astype(np.int64) - self.base
-        inside = (qc >= 0).all(axis=1) & (qc < self.span).all(axis=1)
-        qkey = np.where(inside, qc[:, 0] * self.span[1] + qc[:, 1], -1)
+        qu = np.floor(q[:, a] / self.cell).astype(np.int64) - self.base[0]
+        qw = np.floor(q[:, b] / self.cell).astype(np.int64) - self.base[1]
+        inside = (qu >= 0) & (qw >= 0) & (qu < span[0]) & (qw < span[1])
+        qkey = np.where(inside, qu * span[1] + qw, -1)
         start = np.searchsorted(self.key, qkey)
         n_cand = np.searchsorted(self.key, qkey, side="right") - start
         ray = np.repeat(np.arange(rows.size), n_cand)
-        offset = np.repeat(start - (np.cumsum(n_cand) - n_cand), n_cand)
-        cand = self.tri_id[offset + np.arange(ray.size)]
+        ent = np.repeat(start - (np.cumsum(n_cand) - n_cand), n_cand) + np.arange(ray.size)
+        ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2 = self.data.take(ent, axis=1)
         # Barycentric coordinates of the ray's foot in the triangle's projection.
-        fu, fv = q[ray, a] - ou[cand], q[ray, b] - ov[cand]
-        s = (fu * e2v[cand] - fv * e2u[cand]) * inv_det[cand]
-        r = (e1u[cand] * fv - e1v[cand] * fu) * inv_det[cand]
-        hit = (s >= 0) & (r >= 0) & (s + r <= 1)
-        ray, cand, s, r = ray[hit], cand[hit], s[hit], r[hit]
-        keep = (self.tris[cand] != rows[ray, None]).all(axis=1)  # not the point's own triangles
-        ray, cand, s, r = ray[keep], cand[keep], s[keep], r[keep]
+        fu, fv = np.repeat(q[:, a], n_cand) - ou, np.repeat(q[:, b], n_cand) - ov
+        s = (fu * e2v - fv * e2u) * inv_det
+        r = (e1u * fv - e1v * fu) * inv_det
+        hit = np.flatnonzero((s >= 0) & (r >= 0) & (s + r <= 1))
+        own, corners = rows.take(ray.take(hit)), self.corners.take(ent.take(hit), axis=1)
+        hit = hit[(corners != own).all(axis=0)]  # not the point's own triangles
+        ray = ray.take(hit)
         # Hits at one height are one crossing (triangles of different rings over one place);
         # the two faces of a thin part are much farther apart than the tolerance.
-        height = z0[cand] + s * z1[cand] + r * z2[cand] - q[ray, self.d]
+        height = z0.take(hit) + s.take(hit) * z1.take(hit) + r.take(hit) * z2.take(hit)
+        height -= q[:, self.d].take(ray)
         srt = np.lexsort((height, ray))
         ray, height = ray[srt], height[srt]
         above = height > 0

@@ -533,7 +533,8 @@ def _orient_rings(
     pb = pairs.indices.astype(np.int64)
     pair_key = pa * n_pts + pb  # sorted
     n_comp, labels = csgraph.connected_components(pairs, directed=False)  # no entry is 0
-    _, roots = np.unique(labels, return_index=True)
+    roots = np.empty(n_comp, np.int64)  # the first point of each component
+    roots[labels[::-1]] = np.arange(n_pts - 1, -1, -1)  # of repeated indices the last is kept
     edge_rel = np.where(agree < 0, -1.0, 1.0)  # relative sign of each pair, by pair_key
 
     def signs(tree):
@@ -605,34 +606,156 @@ def _ray_votes(
     once) is even from outside a closed surface and odd from inside, whatever the orientation
     of the triangles. Triangles of the point itself are left out, so the far face of a thin
     part still counts. Returns per ring +1 (the normal side is outside), -1 (inside) or 0 (no
-    ray pair says, e.g. on an open surface).
+    ray pair says, e.g. on an open surface). :class:`_RayVotes` does the same for a sequence
+    of ring sets.
     """
-    if normal is None:
-        normal = _ring_normals(points, tris)
-    length = np.linalg.norm(normal, axis=1, keepdims=True)
-    # Each triangle once (a place covered by several rings is one crossing anyway); its
-    # orientation does not matter to the crossing test.
-    t = np.sort(tris[mask], axis=1)
-    t = t[np.lexsort(t.T[::-1])]
-    t = t[np.concatenate([[True], (t[1:] != t[:-1]).any(axis=1)])]
-    edge = float(np.median(np.linalg.norm(points[t[:, 1]] - points[t[:, 0]], axis=1)))
-    votes = np.zeros(len(points), np.int64)
-    for frame in _RAY_FRAMES:  # along the frame's axes: its coordinates are the cloud's
-        turned, turned_normal = points @ frame.T, normal @ frame.T
-        steep = (np.abs(turned_normal) >= 0.5 * length) & (length > 0)
-        v = turned[t]  # (E, 3, 3)
-        for d in range(3):
-            rays = np.flatnonzero(steep[:, d])
-            if rays.size:
-                columns = _Columns.build(turned, t, v, edge, d)
-                vote = np.concatenate(_in_blocks(columns.votes, rays.size, rays))
-                votes[rays] += np.where(turned_normal[rays, d] > 0, vote, -vote)
-    return np.sign(votes)
+    return _RayVotes(points)(tris, mask, normal)
+
+
+class _RayVotes:
+    """The votes of :func:`_ray_votes` for successive ring sets of one cloud.
+
+    The passes of :func:`build_rings` rebuild a few rings at a time and vote again on the whole
+    cloud. A ray's vote depends only on the triangles its line passes through, so after the
+    first call only the rays from the changed rings and those whose column meets a triangle
+    of a changed ring (old or new) are cast again; the others keep their votes. The columns
+    and the hit tolerance (a twentieth of the median ring edge) are those of the first call.
+    Measured on two random spheres of 20k points 0.02 apart, six votes: 5.2 s cast in full
+    every time, against 1.5 s.
+    """
+
+    def __init__(self, points: np.ndarray):
+        self.points = points
+        self.last = None  # the last call's tris and mask, and per direction (cell, votes)
+
+    def __call__(self, tris, mask, normal=None) -> np.ndarray:
+        points, n_pts = self.points, len(self.points)
+        if normal is None:
+            normal = _ring_normals(points, tris)
+        length = np.linalg.norm(normal, axis=1, keepdims=True)
+        t = _unique_triangles(tris, mask, n_pts)
+        listed = np.where(mask[..., None], tris, -1)  # the triangles of each ring, -1 padded
+        if self.last is None:
+            self.edge = float(np.median(np.linalg.norm(points[t[:, 1]] - points[t[:, 0]], axis=1)))
+            state = None
+        else:
+            old, state = self.last
+            width = max(listed.shape[1], old.shape[1])
+            new, old = (
+                np.pad(x, ((0, 0), (0, width - x.shape[1]), (0, 0)), constant_values=-1)
+                for x in (listed, old)
+            )
+            changed = np.flatnonzero((new != old).any(axis=(1, 2)))
+            # The triangles of the changed rings, before and after. Their columns hold the
+            # rays from those rings' points too (each is a corner of its triangles).
+            touched = np.concatenate([new[changed], old[changed]]).reshape(-1, 3)
+            touched = touched[touched[:, 0] >= 0]
+        votes = np.zeros(n_pts, np.int64)
+        new_state = []
+        # Along each frame's axes: its coordinates are the cloud's.
+        for f, frame in enumerate(_RAY_FRAMES):
+            turned, turned_normal = points @ frame.T, normal @ frame.T
+            steep = (np.abs(turned_normal) >= 0.5 * length) & (length > 0)
+            v = turned[t]  # (E, 3, 3)
+            for d in range(3):
+                rays = np.flatnonzero(steep[:, d])
+                cell, raw = (None, None) if state is None else state[3 * f + d]
+                if cell is None:  # no votes yet along this axis
+                    cast, only = rays, None
+                    raw = np.zeros(n_pts, np.int64)
+                else:
+                    grid = _Grid(turned, d, cell)
+                    hot = _sorted_unique(grid.entries(turned[touched])[1])
+                    cast = rays[_isin_sorted(grid.key(turned[rays]), hot)]
+                    only = _sorted_unique(grid.key(turned[cast]))
+                if cast.size:
+                    columns = _Columns.build(turned, t, v, self.edge, d, cell, only)
+                    raw[cast] = np.concatenate(_in_blocks(columns.votes, cast.size, cast))
+                    cell = columns.grid.cell
+                new_state.append((cell, raw))
+                votes[rays] += np.where(turned_normal[rays, d] > 0, raw[rays], -raw[rays])
+        self.last = listed, new_state
+        return np.sign(votes)
+
+
+def _unique_triangles(tris, mask, n_pts: int) -> np.ndarray:
+    """The ring triangles ``(E, 3)`` once each, as sorted triples in lexicographic order.
+
+    Each triangle once: a place covered by several rings is one crossing anyway, and the
+    orientation does not matter to the crossing test. By columns and one integer key where
+    the key fits (3x faster than sorting the rows and their lexicographic order)."""
+    t0, t1, t2 = (tris[:, :, c][mask].astype(np.int64, copy=False) for c in range(3))
+    small, large = np.minimum(np.minimum(t0, t1), t2), np.maximum(np.maximum(t0, t1), t2)
+    mid = t0 + t1 + t2 - small - large
+    if n_pts < 2**21:  # n_pts**3 < 2**63
+        key = _sorted_unique((small * n_pts + mid) * n_pts + large)
+        return np.stack([key // (n_pts * n_pts), key // n_pts % n_pts, key % n_pts], axis=1)
+    t = np.stack([small, mid, large], axis=1)
+    t = t[np.lexsort((large, mid, small))]
+    return t[np.concatenate([[True], (t[1:] != t[:-1]).any(axis=1)])]
+
+
+def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
+    """``np.isin(a, sorted_b)`` for a sorted ``sorted_b``."""
+    if sorted_b.size == 0:
+        return np.zeros(a.shape, bool)
+    at = np.minimum(np.searchsorted(sorted_b, a), sorted_b.size - 1)
+    return sorted_b[at] == a
+
+
+@dataclasses.dataclass
+class _Grid:
+    """Square columns of side ``cell`` along axis ``d`` over the whole cloud ``points``."""
+
+    plane: tuple[int, int]
+    cell: float
+    base: tuple[int, int]
+    span: tuple[int, int]
+
+    def __init__(self, points, d: int, cell: float):
+        self.plane = tuple(c for c in range(3) if c != d)
+        self.cell = cell
+        lo = [int(np.floor(points[:, c].min() / cell)) for c in self.plane]
+        hi = [int(np.floor(points[:, c].max() / cell)) for c in self.plane]
+        self.base, self.span = tuple(lo), (hi[0] - lo[0] + 1, hi[1] - lo[1] + 1)
+
+    def key(self, q: np.ndarray) -> np.ndarray:
+        """The column of each point ``q`` ``(M, 3)``."""
+        (a, b), cell = self.plane, self.cell
+        qu = np.floor(q[:, a] / cell).astype(np.int64) - self.base[0]
+        qw = np.floor(q[:, b] / cell).astype(np.int64) - self.base[1]
+        return qu * self.span[1] + qw
+
+    def entries(self, v: np.ndarray, box=None) -> tuple[np.ndarray, np.ndarray]:
+        """``(triangle, column)`` pairs of the columns that the bounding boxes of the
+        triangles ``v`` ``(E, 3, 3)`` meet (``box``: their ``_boxes``, if known)."""
+        lo_u, lo_w, n_u, per = self.ranges(_boxes(v, self.plane) if box is None else box)
+        entry = np.repeat(np.arange(per.size), per)
+        k_w, k_u = np.divmod(
+            np.arange(entry.size) - np.repeat(np.cumsum(per) - per, per), n_u[entry]
+        )
+        key = (lo_u[entry] + k_u - self.base[0]) * self.span[1] + (lo_w[entry] + k_w - self.base[1])
+        return entry, key
+
+    def ranges(self, box):
+        """First columns, column counts along ``u`` and columns met of bounding boxes."""
+        lo_u, lo_w, hi_u, hi_w = (np.floor(x / self.cell).astype(np.int64) for x in box)
+        n_u = hi_u - lo_u + 1
+        return lo_u, lo_w, n_u, n_u * (hi_w - lo_w + 1)
+
+
+def _boxes(v: np.ndarray, plane) -> list:
+    """Bounding boxes ``[min_u, min_w, max_u, max_w]`` of triangles ``v`` ``(E, 3, 3)`` in
+    ``plane``, coordinate by coordinate (3x faster than reducing ``(E, 3, 2)`` boxes)."""
+    u, w = v[:, :, plane[0]].T, v[:, :, plane[1]].T
+    return [np.minimum(np.minimum(x[0], x[1]), x[2]) for x in (u, w)] + [
+        np.maximum(np.maximum(x[0], x[1]), x[2]) for x in (u, w)
+    ]
 
 
 @dataclasses.dataclass
 class _Columns:
-    """Triangles binned by square columns along axis ``d``, for the rays of :func:`_ray_votes`.
+    """Triangles binned by the columns of a :class:`_Grid`, for the rays of :func:`_ray_votes`.
 
     Each triangle is in the columns its bounding box meets. The entries (column, triangle) are
     sorted by column, and each carries its triangle's data in the plane across the axis
@@ -643,19 +766,18 @@ class _Columns:
 
     points: np.ndarray
     d: int
-    plane: tuple[int, int]
-    cell: float
+    grid: _Grid
     edge: float
-    base: tuple[int, int]
-    span: tuple[int, int]
     key: np.ndarray  # the sorted column of each entry
     data: np.ndarray  # (10, C): ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2 by entry
     corners: np.ndarray  # (3, C): the triangle's points by entry
 
     @classmethod
-    def build(cls, points, tris, v, edge: float, d: int) -> _Columns:
+    def build(cls, points, tris, v, edge: float, d: int, cell=None, only=None) -> _Columns:
         """Columns along axis ``d`` for the triangles ``tris`` (their corners ``v``,
-        ``(E, 3, 3)``), of the size of the median ring edge ``edge`` or coarser."""
+        ``(E, 3, 3)``), of side ``cell``: by default the median ring edge ``edge``, or coarser
+        if long triangles would each meet many. With ``only`` (sorted column keys), only the
+        entries of those columns."""
         a, b = [c for c in range(3) if c != d]
         (u0, u1, u2), (w0, w1, w2) = v[:, :, a].T, v[:, :, b].T
         e1u, e1v, e2u, e2v = u1 - u0, w1 - w0, u2 - u0, w2 - w0
@@ -663,52 +785,27 @@ class _Columns:
         crossable = np.flatnonzero(det != 0)  # a ray along the axis cannot cross edge-on ones
         inv_det = np.zeros_like(det)
         inv_det[crossable] = 1.0 / det[crossable]
-        z0 = v[:, 0, d]
-        # Bounding boxes coordinate by coordinate (3x faster than reducing (E, 3, 2) boxes).
-        cu, cw = [u[crossable] for u in (u0, u1, u2)], [w[crossable] for w in (w0, w1, w2)]
-        box = [np.minimum(np.minimum(x[0], x[1]), x[2]) for x in (cu, cw)]
-        box += [np.maximum(np.maximum(x[0], x[1]), x[2]) for x in (cu, cw)]
-        # Columns of the size of a ring edge, coarser if long triangles would each meet many.
-        cell = edge
-        while True:
-            lo_u, lo_w, hi_u, hi_w = (np.floor(x / cell).astype(np.int64) for x in box)
-            n_u = hi_u - lo_u + 1
-            per = n_u * (hi_w - lo_w + 1)
-            if per.sum() <= 16 * len(tris):
-                break
-            cell *= 2
-        base = int(lo_u.min()), int(lo_w.min())
-        span = int(hi_u.max()) - base[0] + 1, int(hi_w.max()) - base[1] + 1
-        entry = np.repeat(np.arange(crossable.size), per)
-        k_w, k_u = np.divmod(
-            np.arange(entry.size) - np.repeat(np.cumsum(per) - per, per), n_u[entry]
-        )
-        key = (lo_u[entry] - base[0] + k_u) * span[1] + (lo_w[entry] - base[1] + k_w)
+        box = [x[crossable] for x in _boxes(v, (a, b))]
+        grid = _Grid(points, d, edge if cell is None else cell)
+        while cell is None and grid.ranges(box)[3].sum() > 16 * len(tris):
+            grid = _Grid(points, d, 2 * grid.cell)
+        entry, key = grid.entries(None, box)
+        if only is not None:
+            keep = _isin_sorted(key, only)
+            entry, key = entry[keep], key[keep]
         srt = np.argsort(key)  # the order within a column does not matter
         tri = crossable[entry[srt]]
+        z0 = v[:, 0, d]
         flat = np.stack([u0, w0, e1u, e1v, e2u, e2v, inv_det, z0, v[:, 1, d] - z0, v[:, 2, d] - z0])
-        return cls(
-            points,
-            d,
-            (a, b),
-            cell,
-            edge,
-            base,
-            span,
-            key[srt],
-            flat.take(tri, axis=1),
-            tris.T.take(tri, axis=1),
-        )
+        data, corners = flat.take(tri, axis=1), tris.T.take(tri, axis=1)
+        return cls(points, d, grid, edge, key[srt], data, corners)
 
     def votes(self, rows: np.ndarray) -> np.ndarray:
         """+1 / -1 / 0 for the rays from ``rows`` along the axis: outside above and inside
         below / the reverse / neither."""
-        (a, b), span = self.plane, self.span
+        a, b = self.grid.plane
         q = self.points[rows]
-        qu = np.floor(q[:, a] / self.cell).astype(np.int64) - self.base[0]
-        qw = np.floor(q[:, b] / self.cell).astype(np.int64) - self.base[1]
-        inside = (qu >= 0) & (qw >= 0) & (qu < span[0]) & (qw < span[1])
-        qkey = np.where(inside, qu * span[1] + qw, -1)
+        qkey = self.grid.key(q)
         start = np.searchsorted(self.key, qkey)
         n_cand = np.searchsorted(self.key, qkey, side="right") - start
         ray = np.repeat(np.arange(rows.size), n_cand)
@@ -1009,7 +1106,7 @@ def _facing_rows(pts, unit, verts, cos_min, exterior):
     row, col = np.nonzero((cos < cos_min) & (verts >= 0))
     if exterior:
         row = row[_facing(pts, unit, row, nbr[row, col], cos_min, exterior)]
-    return np.unique(row)
+    return _sorted_unique(row)
 
 
 def _adaptive_rings(
@@ -1202,8 +1299,11 @@ def _outward(points, normal, flip, labels):
 
 
 def _sorted_unique(keys: np.ndarray) -> np.ndarray:
+    """``np.unique`` of a 1-D integer array (10x faster here: NumPy 2.4 hashes)."""
     keys = np.sort(keys)
-    return keys[np.concatenate([[True], keys[1:] != keys[:-1]])]
+    first = np.ones(keys.size, bool)
+    first[1:] = keys[1:] != keys[:-1]
+    return keys[first]
 
 
 def _pattern(verts, in_tri, mask, tris):
@@ -1593,6 +1693,8 @@ def build_rings(
         tips = _close_tips(pts, frames, ring, near, np.flatnonzero(ring[2]), rebuild)
         retried[tips] |= REPAIR_NEIGHBOR_FRAME
 
+    ray_votes = _RayVotes(pts)
+
     def assemble(always_vote=False):
         # A copy: the passes below replace rows of ring[0] while the pattern may be read.
         verts = ring[0][:, : max(int(ring[1].max()), 1)].copy()
@@ -1610,7 +1712,7 @@ def build_rings(
             tris,
             mask,
             frames_oriented=normals is not None,
-            votes=(lambda: _ray_votes(pts, tris, mask, normal)) if dim == 3 else None,
+            votes=(lambda: ray_votes(tris, mask, normal)) if dim == 3 else None,
             always_vote=always_vote,
         )
         if dim == 3:

@@ -284,6 +284,46 @@ def test_ray_votes_tell_outside_from_inside(ico10):
     assert np.all(votes["plane"] == 0)
 
 
+def test_ray_votes_of_changed_rings_are_those_cast_in_full():
+    """:class:`_RayVotes` casts again only the rays that changed rings can reach; each call
+    must equal the votes cast in full on the same rings, and both ways of listing the
+    triangles once must agree."""
+    from lmm_jax._rings import _ray_votes, _RayVotes, _unique_triangles
+
+    a = lmm.random_sphere(1500, seed=6)
+    points = np.r_[a, lmm.random_sphere(1500, seed=7) * 0.6 + np.array([1.62, 0, 0])]
+    first, other = (lmm.build_rings(points, **kw) for kw in ({}, {"k": 7}))
+    width = max(first.triangles.shape[1], other.triangles.shape[1])
+
+    def padded(rings):
+        tris, mask = np.asarray(rings.triangles), np.asarray(rings.triangle_mask)
+        fill = np.broadcast_to(np.arange(len(points))[:, None, None], (len(points), width, 3))
+        out, m = fill.copy(), np.zeros((len(points), width), bool)
+        out[:, : tris.shape[1]], m[:, : mask.shape[1]] = (
+            np.where(mask[..., None], tris, fill[:, : tris.shape[1]]),
+            mask,
+        )
+        return out, m
+
+    (t1, m1), (t2, m2) = padded(first), padded(other)
+    rng = np.random.default_rng(0)
+    steps = [(t1, m1)]
+    for share in (0.02, 0.3):  # rows taken from the other rings, then some turned around
+        rows = rng.random(len(points)) < share
+        t, m = (
+            np.where(rows[:, None, None], t2, steps[-1][0]),
+            np.where(rows[:, None], m2, steps[-1][1]),
+        )
+        steps.append((t, m))
+    turned = steps[-1][0].copy()
+    turned[:40] = turned[:40, :, [0, 2, 1]]
+    steps += [(turned, steps[-1][1]), steps[0]]
+    votes = _RayVotes(points)
+    for t, m in steps:
+        np.testing.assert_array_equal(votes(t, m), _ray_votes(points, t, m))
+    assert np.array_equal(_unique_triangles(t1, m1, len(points)), _unique_triangles(t1, m1, 2**21))
+
+
 def test_rings_is_a_pytree(ico10):
     points, rings = ico10
     leaves, treedef = jax.tree_util.tree_flatten(rings)

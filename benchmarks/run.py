@@ -62,6 +62,7 @@ TOUCH_GAPS = (0.01, 0.02, 0.04)
 DIAG_SIZES = (16000, 32000)
 SPEED_SIZES = (100_000, 1_000_000)
 SHAPES = ("spot", "cheburashka")
+SHAPE_REPEATS = 3  # timed calls per library and shape of section 4
 
 # robust_laplacian.point_cloud_laplacian(points, mollify_factor=1e-05, n_neighbors=30): we call
 # it with its defaults; it returns (L, M) with M the diagonal (lumped) mass matrix.
@@ -572,7 +573,12 @@ def section_shapes(data_dir: Path) -> dict:
     head = "### 4. Real shapes (reference: the mesh's own area and volume)"
     if not data_dir.is_dir():
         return missing_data("real_shapes", head, data_dir)
-    raw, area_rows, vol_rows = [], [], []
+    import jax
+    import robust_laplacian
+
+    import lmm_jax as lmm
+
+    raw, area_rows, vol_rows, speed_rows = [], [], [], []
     notes = Footnotes()
     for name in SHAPES:
         path = data_dir / f"{name}.npz"
@@ -583,6 +589,16 @@ def section_shapes(data_dir: Path) -> dict:
         p = np.asarray(d["points"], dtype=np.float64)
         ref_a, ref_v = float(d["mesh_area"]), float(d["mesh_volume"])
         ra, _ = rl_area(p)
+        # Interleaved, best of SHAPE_REPEATS, after the calls above compiled our kernels.
+        t_ours, t_rl = [], []
+        for _ in range(SHAPE_REPEATS):
+            t_ours.append(
+                timed(lambda p=p: jax.block_until_ready(lmm.mass_matrix(p, lmm.build_rings(p))))[1]
+            )
+            t_rl.append(timed(robust_laplacian.point_cloud_laplacian, p)[1])
+        speed_rows.append(
+            [name, len(p), fmt_s(min(t_ours)), fmt_s(min(t_rl)), ratio(min(t_ours), min(t_rl))]
+        )
         mesh_normals = vertex_normals(p, d["faces"])
         for label, normals in ((name, None), (f"{name}, mesh normals", mesh_normals)):
             try:
@@ -657,6 +673,15 @@ def section_shapes(data_dir: Path) -> dict:
             vol_rows,
         ),
     ]
+    text += [
+        "",
+        f"Speed, best of {SHAPE_REPEATS} interleaved calls in this process (after the calls "
+        "above, so our kernels are compiled): ours = `build_rings(points)` + `mass_matrix` "
+        "(with the gap and sharp-feature passes and the ray votes these shapes take), theirs = "
+        "`robust_laplacian.point_cloud_laplacian(points)`. Ratio = ours / theirs.",
+        "",
+        md_table(["shape", "N", "ours (s)", "robust_laplacian (s)", "ratio ours/RL"], speed_rows),
+    ]
     if notes.items:
         text += [""] + notes.lines()
     if any("volume_tetra_allow_open" in r["ours"] for r in raw):
@@ -666,7 +691,7 @@ def section_shapes(data_dir: Path) -> dict:
             "`lmm.volume(points, rings, allow_open=True)`, the library's approximation that "
             "leaves out the open rings' share.",
         ]
-    return {"key": "real_shapes", "markdown": "\n".join(text), "raw": raw}
+    return {"key": "real_shapes", "markdown": "\n".join(text), "raw": raw, "speed": speed_rows}
 
 
 # ------------------------------------------------------------------------------------------

@@ -617,16 +617,17 @@ class _RayVotes:
 
     The passes of :func:`build_rings` rebuild a few rings at a time and vote again on the whole
     cloud. A ray's vote depends only on the triangles its line passes through, so after the
-    first call only the rays from the changed rings and those whose column meets a triangle
-    of a changed ring (old or new) are cast again; the others keep their votes. The columns
-    and the hit tolerance (a twentieth of the median ring edge) are those of the first call.
-    Measured on two random spheres of 20k points 0.02 apart, six votes: 5.2 s cast in full
-    every time, against 1.5 s.
+    first call only the rays in a column that a triangle of a changed ring (old or new) meets
+    are cast again; the others keep their votes. The column sizes and the hit tolerance (a
+    twentieth of the median ring edge) are those of the first call. Measured, with the same
+    votes: on two random spheres of 20k points 0.02 apart, six calls take 1.5 s against 3.7 s
+    cast in full every time (2.4 against 5.9 s on a loaded machine); on cheburashka, five
+    calls take 0.47 s against 0.65 s.
     """
 
     def __init__(self, points: np.ndarray):
         self.points = points
-        self.last = None  # the last call's tris and mask, and per direction (cell, votes)
+        self.last = None  # the last call's triangles by ring, and per axis (cell, votes)
 
     def __call__(self, tris, mask, normal=None) -> np.ndarray:
         points, n_pts = self.points, len(self.points)
@@ -665,7 +666,7 @@ class _RayVotes:
                     raw = np.zeros(n_pts, np.int64)
                 else:
                     grid = _Grid(turned, d, cell)
-                    hot = _sorted_unique(grid.entries(turned[touched])[1])
+                    hot = _sorted_unique(grid.entries(_boxes(turned[touched], grid.plane))[1])
                     cast = rays[_isin_sorted(grid.key(turned[rays]), hot)]
                     only = _sorted_unique(grid.key(turned[cast]))
                 if cast.size:
@@ -703,14 +704,8 @@ def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
     return sorted_b[at] == a
 
 
-@dataclasses.dataclass
 class _Grid:
     """Square columns of side ``cell`` along axis ``d`` over the whole cloud ``points``."""
-
-    plane: tuple[int, int]
-    cell: float
-    base: tuple[int, int]
-    span: tuple[int, int]
 
     def __init__(self, points, d: int, cell: float):
         self.plane = tuple(c for c in range(3) if c != d)
@@ -726,10 +721,10 @@ class _Grid:
         qw = np.floor(q[:, b] / cell).astype(np.int64) - self.base[1]
         return qu * self.span[1] + qw
 
-    def entries(self, v: np.ndarray, box=None) -> tuple[np.ndarray, np.ndarray]:
-        """``(triangle, column)`` pairs of the columns that the bounding boxes of the
-        triangles ``v`` ``(E, 3, 3)`` meet (``box``: their ``_boxes``, if known)."""
-        lo_u, lo_w, n_u, per = self.ranges(_boxes(v, self.plane) if box is None else box)
+    def entries(self, box) -> tuple[np.ndarray, np.ndarray]:
+        """``(triangle, column)`` pairs of the columns that bounding boxes (:func:`_boxes`)
+        meet."""
+        lo_u, lo_w, n_u, per = self.ranges(box)
         entry = np.repeat(np.arange(per.size), per)
         k_w, k_u = np.divmod(
             np.arange(entry.size) - np.repeat(np.cumsum(per) - per, per), n_u[entry]
@@ -789,7 +784,7 @@ class _Columns:
         grid = _Grid(points, d, edge if cell is None else cell)
         while cell is None and grid.ranges(box)[3].sum() > 16 * len(tris):
             grid = _Grid(points, d, 2 * grid.cell)
-        entry, key = grid.entries(None, box)
+        entry, key = grid.entries(box)
         if only is not None:
             keep = _isin_sorted(key, only)
             entry, key = entry[keep], key[keep]

@@ -463,10 +463,12 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
     that missed the surface). Independent of the ring's orientation; any dimension.
     """
     if points.shape[1] == 3:
-        b = _triangle_normals(points, tris, mask)
-        return np.linalg.norm(b.sum(axis=1), axis=1) / np.maximum(
-            np.linalg.norm(b, axis=2).sum(axis=1), 1e-300
-        )
+        # Coordinate by coordinate on contiguous rows (3x faster than (N, T, 3, 3) corners).
+        coords = np.ascontiguousarray(points.T)
+        u, v = (coords[:, tris[:, :, c]] - coords[:, :, None] for c in (1, 2))
+        b = [(u[i] * v[j] - u[j] * v[i]) * mask for i, j in ((1, 2), (2, 0), (0, 1))]
+        total = np.sqrt(sum(x.sum(axis=1) ** 2 for x in b))
+        return total / np.maximum(np.sqrt(sum(x * x for x in b)).sum(axis=1), 1e-300)
     p = points[tris]
     e1, e2 = p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]
     e1, e2 = e1 * mask[..., None], e2 * mask[..., None]

@@ -59,6 +59,7 @@ RANDOM_SIZES = (2000, 4000, 8000, 16000)
 RANDOM_SEED = 0
 TOUCH_N = 3000  # points per sphere of section 3c
 TOUCH_GAPS = (0.01, 0.02, 0.04)
+TOUCH_SPEED_N, TOUCH_SPEED_GAP = 20_000, 0.02  # points per sphere and gap of 3c's speed row
 DIAG_SIZES = (16000, 32000)
 SPEED_SIZES = (100_000, 1_000_000)
 SHAPES = ("spot", "cheburashka")
@@ -542,6 +543,12 @@ def section_touching() -> dict:
                 o["rings"]["orientation_conflicts"],
             ]
         )
+    # Speed on a larger pair: every pass (gaps, sharp features, ray votes) runs here.
+    m = TOUCH_SPEED_N
+    big = np.concatenate([lmm.random_sphere(m, seed=6), lmm.random_sphere(m, seed=7)])
+    big[m:, 0] += 2.0 + TOUCH_SPEED_GAP
+    race(big, 1)  # compiles our kernels for this size
+    t_ours, t_rl = race(big, 2)
     text = [
         "### 3c. Two touching spheres (orientation across a thin gap)",
         "",
@@ -563,21 +570,22 @@ def section_touching() -> dict:
             ],
             rows,
         ),
+        "",
+        f"Speed on two spheres of {m:,} points (`random_sphere`, seeds 6 and 7), gap "
+        f"{TOUCH_SPEED_GAP}: `build_rings` + `mass_matrix` {fmt_s(t_ours)} s, robust-laplacian's "
+        f"`point_cloud_laplacian` {fmt_s(t_rl)} s (best of 2 interleaved calls after one that "
+        f"compiles our kernels), ratio ours/RL {ratio(t_ours, t_rl)}.",
     ]
     if notes.items:
         text += [""] + notes.lines()
-    return {"key": "touching_spheres", "markdown": "\n".join(text), "raw": raw}
+    speed = {"n": 2 * m, "gap": TOUCH_SPEED_GAP, "ours_s": t_ours, "rl_s": t_rl}
+    return {"key": "touching_spheres", "markdown": "\n".join(text), "raw": raw, "speed": speed}
 
 
 def section_shapes(data_dir: Path) -> dict:
     head = "### 4. Real shapes (reference: the mesh's own area and volume)"
     if not data_dir.is_dir():
         return missing_data("real_shapes", head, data_dir)
-    import jax
-    import robust_laplacian
-
-    import lmm_jax as lmm
-
     raw, area_rows, vol_rows, speed_rows = [], [], [], []
     notes = Footnotes()
     for name in SHAPES:
@@ -589,16 +597,8 @@ def section_shapes(data_dir: Path) -> dict:
         p = np.asarray(d["points"], dtype=np.float64)
         ref_a, ref_v = float(d["mesh_area"]), float(d["mesh_volume"])
         ra, _ = rl_area(p)
-        # Interleaved, best of SHAPE_REPEATS, after the calls above compiled our kernels.
-        t_ours, t_rl = [], []
-        for _ in range(SHAPE_REPEATS):
-            t_ours.append(
-                timed(lambda p=p: jax.block_until_ready(lmm.mass_matrix(p, lmm.build_rings(p))))[1]
-            )
-            t_rl.append(timed(robust_laplacian.point_cloud_laplacian, p)[1])
-        speed_rows.append(
-            [name, len(p), fmt_s(min(t_ours)), fmt_s(min(t_rl)), ratio(min(t_ours), min(t_rl))]
-        )
+        t_ours, t_rl = race(p, SHAPE_REPEATS)  # after the calls above compiled our kernels
+        speed_rows.append([name, len(p), fmt_s(t_ours), fmt_s(t_rl), ratio(t_ours, t_rl)])
         mesh_normals = vertex_normals(p, d["faces"])
         for label, normals in ((name, None), (f"{name}, mesh normals", mesh_normals)):
             try:
@@ -1014,6 +1014,24 @@ def timed(fn, *args, **kwargs):
     except Exception as exc:  # noqa: BLE001 - recorded in the table
         out = short_error(exc)
     return out, time.perf_counter() - t0
+
+
+def race(points: np.ndarray, repeats: int) -> tuple[float, float]:
+    """Best wall times of ``repeats`` interleaved calls of ours (``build_rings`` +
+    ``mass_matrix``) and robust-laplacian's ``point_cloud_laplacian`` on ``points``."""
+    import jax
+    import robust_laplacian
+
+    import lmm_jax as lmm
+
+    def one():
+        return jax.block_until_ready(lmm.mass_matrix(points, lmm.build_rings(points)))
+
+    t_ours, t_rl = [], []
+    for _ in range(repeats):
+        t_ours.append(timed(one)[1])
+        t_rl.append(timed(robust_laplacian.point_cloud_laplacian, points)[1])
+    return min(t_ours), min(t_rl)
 
 
 def call_s(r: dict, i: int, key: str = "total_s"):

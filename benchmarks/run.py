@@ -597,7 +597,7 @@ def section_shapes(data_dir: Path) -> dict:
         p = np.asarray(d["points"], dtype=np.float64)
         ref_a, ref_v = float(d["mesh_area"]), float(d["mesh_volume"])
         ra, _ = rl_area(p)
-        t_ours, t_rl = race(p, SHAPE_REPEATS)  # after the calls above compiled our kernels
+        t_ours, t_rl = race(p, SHAPE_REPEATS)  # our first call compiles the kernels
         speed_rows.append([name, len(p), fmt_s(t_ours), fmt_s(t_rl), ratio(t_ours, t_rl)])
         mesh_normals = vertex_normals(p, d["faces"])
         for label, normals in ((name, None), (f"{name}, mesh normals", mesh_normals)):
@@ -675,8 +675,8 @@ def section_shapes(data_dir: Path) -> dict:
     ]
     text += [
         "",
-        f"Speed, best of {SHAPE_REPEATS} interleaved calls in this process (after the calls "
-        "above, so our kernels are compiled): ours = `build_rings(points)` + `mass_matrix` "
+        f"Speed, best of {SHAPE_REPEATS} interleaved calls in this process (our first call "
+        "compiles the kernels for the shape): ours = `build_rings(points)` + `mass_matrix` "
         "(with the gap and sharp-feature passes and the ray votes these shapes take), theirs = "
         "`robust_laplacian.point_cloud_laplacian(points)`. Ratio = ours / theirs.",
         "",

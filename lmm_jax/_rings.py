@@ -295,14 +295,17 @@ def _in_blocks(fn, n_rows: int, *arrays, widths=None) -> list:
 
     The blocks are of equal size and, from a quarter of ``_BLOCK`` rows on, as many as a
     multiple of the cores, so that no core waits for the last block. With ``widths``
-    ``(n_rows,)`` ascending (the candidates per row of the ring kernel), blocks are also cut
-    where the width grows by half, so that a few wide rows do not widen a whole block.
+    ``(n_rows,)`` ascending (the candidates per row of the ring kernel), blocks of that many
+    rows are also cut where the width grows by half, so that a few wide rows do not widen a
+    whole block. Fewer rows stay in one block: the kernel's cost is then its steps over the
+    width, which cuts would repeat (cheburashka's build 10% faster, same rings).
     """
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
-    workers = max(cores or 1, 1) if 4 * n_rows >= _BLOCK else 1
+    many = 4 * n_rows >= _BLOCK
+    workers = max(cores or 1, 1) if many else 1
     n_blocks = max(math.ceil(math.ceil(n_rows / _BLOCK) / workers) * workers, 1)
     cuts = np.arange(0, n_rows, math.ceil(n_rows / n_blocks))
-    if widths is not None and n_rows:
+    if widths is not None and many:
         ladder = 8 * 1.5 ** np.arange(math.log(max(widths[-1], 8) / 8, 1.5) + 1)
         cuts = np.union1d(cuts, np.searchsorted(widths, ladder, side="right"))
     cuts = np.unique(np.r_[cuts, n_rows])

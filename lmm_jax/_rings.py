@@ -511,19 +511,11 @@ def _orient_rings(
     votes decided against the propagated signs.
     """
     n_pts = points.shape[0]
-    # The triangles (E,) by columns, with the owner first: the masks of the columns are 2.5x
-    # faster than tris[mask] at 100k points, and the sorted triple by columns 3x faster than
-    # np.sort by rows.
-    t0, t1, t2 = (tris[:, :, c][mask].astype(np.int64, copy=False) for c in range(3))
-    owner = t0
-    small, large = np.minimum(np.minimum(t0, t1), t2), np.maximum(np.maximum(t0, t1), t2)
+    (t0, t1, t2), _, order, first = _triangle_groups(tris, mask, n_pts)
     inversions = (t0 > t1).astype(int) + (t0 > t2) + (t1 > t2)
     parity = 1 - 2 * (inversions % 2)  # +1 when (i, j, k) is a rotation of the sorted triple
-    key = (small * n_pts + (t0 + t1 + t2 - small - large)) * n_pts + large
-    order = np.argsort(key, kind="stable")
-    key, owner, parity = key[order], owner[order], parity[order]
-    first = np.concatenate([[True], key[1:] != key[:-1]])
-    head = np.maximum.accumulate(np.where(first, np.arange(key.size), 0))
+    owner, parity = t0[order], parity[order]
+    head = np.maximum.accumulate(np.where(first, np.arange(first.size), 0))
     pair = ~first
     a, b = owner[head[pair]], owner[pair]
     rel = parity[head[pair]] * parity[pair]
@@ -684,21 +676,36 @@ class _RayVotes:
         return np.sign(votes)
 
 
-def _unique_triangles(tris, mask, n_pts: int) -> np.ndarray:
-    """The ring triangles ``(E, 3)`` once each, as sorted triples in lexicographic order.
+def _triangle_groups(tris, mask, n_pts: int):
+    """The ring triangles ``(E,)`` by columns ``(t0, t1, t2)`` (the owner first) and as sorted
+    triples ``(small, mid, large)``, the stable order that sorts the triples
+    lexicographically, and where each triple first occurs in that order.
 
-    Each triangle once: a place covered by several rings is one crossing anyway, and the
-    orientation does not matter to the crossing test. By columns and one integer key where
-    the key fits (3x faster than sorting the rows and their lexicographic order)."""
+    The masks of the columns are 2.5x faster than ``tris[mask]`` at 100k points, and the
+    sorted triple by columns 3x faster than ``np.sort`` by rows. Below 2**21 points one
+    integer key sorts them (``n_pts**3 < 2**63``); beyond, three keys do.
+    """
     t0, t1, t2 = (tris[:, :, c][mask].astype(np.int64, copy=False) for c in range(3))
     small, large = np.minimum(np.minimum(t0, t1), t2), np.maximum(np.maximum(t0, t1), t2)
     mid = t0 + t1 + t2 - small - large
-    if n_pts < 2**21:  # n_pts**3 < 2**63
-        key = _sorted_unique((small * n_pts + mid) * n_pts + large)
-        return np.stack([key // (n_pts * n_pts), key // n_pts % n_pts, key % n_pts], axis=1)
-    t = np.stack([small, mid, large], axis=1)
-    t = t[np.lexsort((large, mid, small))]
-    return t[np.concatenate([[True], (t[1:] != t[:-1]).any(axis=1)])]
+    if n_pts < 2**21:
+        key = (small * n_pts + mid) * n_pts + large
+        order = np.argsort(key, kind="stable")
+        sorted_sets = key[order][None]
+    else:
+        order = np.lexsort((large, mid, small))
+        sorted_sets = np.stack([small, mid, large])[:, order]
+    first = np.ones(order.size, bool)
+    first[1:] = (sorted_sets[:, 1:] != sorted_sets[:, :-1]).any(axis=0)
+    return (t0, t1, t2), (small, mid, large), order, first
+
+
+def _unique_triangles(tris, mask, n_pts: int) -> np.ndarray:
+    """The ring triangles ``(E, 3)`` once each, as sorted triples in lexicographic order: a
+    place covered by several rings is one crossing anyway, and the orientation does not matter
+    to the crossing test."""
+    _, sets, order, first = _triangle_groups(tris, mask, n_pts)
+    return np.stack(sets, axis=1)[order[first]]
 
 
 def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:

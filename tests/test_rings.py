@@ -287,8 +287,8 @@ def test_ray_votes_tell_outside_from_inside(ico10):
 def test_ray_votes_of_changed_rings_are_those_cast_in_full():
     """:class:`_RayVotes` casts again only the rays that changed rings can reach; each call
     must equal the votes cast in full on the same rings, and both ways of listing the
-    triangles once must agree."""
-    from lmm_jax._rings import _ray_votes, _RayVotes, _unique_triangles
+    triangles once (by one integer key below 2**21 points, by three above) must agree."""
+    from lmm_jax._rings import _ray_votes, _RayVotes, _triangle_groups, _unique_triangles
 
     a = lmm.random_sphere(1500, seed=6)
     points = np.r_[a, lmm.random_sphere(1500, seed=7) * 0.6 + np.array([1.62, 0, 0])]
@@ -322,6 +322,9 @@ def test_ray_votes_of_changed_rings_are_those_cast_in_full():
     for t, m in steps:
         np.testing.assert_array_equal(votes(t, m), _ray_votes(points, t, m))
     assert np.array_equal(_unique_triangles(t1, m1, len(points)), _unique_triangles(t1, m1, 2**21))
+    # The same order for the orientation's grouping, by one key or by three.
+    by_key, by_three = (_triangle_groups(t1, m1, n)[2:] for n in (len(points), 2**21))
+    assert all(np.array_equal(a, b) for a, b in zip(by_key, by_three, strict=True))
 
 
 def test_rings_is_a_pytree(ico10):

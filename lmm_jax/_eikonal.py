@@ -41,7 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from . import _validate
-from ._rings import Rings
+from ._rings import Rings, unfolded
 
 __all__ = ["distance", "DISTANCE_METHODS"]
 
@@ -296,6 +296,7 @@ def _solve(points, rings: Rings, fixed, d0, method: str, scheme: str) -> jax.Arr
 
 @functools.partial(jax.jit, static_argnames=("method", "scheme"))
 def _guarded_solve(points, rings: Rings, marked, targets, method: str, scheme: str):
+    rings = unfolded(rings)
     # Under jit a non-finite coordinate cannot raise; it must not reach the solver either.
     def solve(p):
         return _solve(p, rings, *_seeds(p, rings, marked, targets), method, scheme)
@@ -320,6 +321,7 @@ def _distance_bwd(method, scheme, res, g_d):
 
 @functools.partial(jax.jit, static_argnames=("scheme",))
 def _adjoint(scheme, points, rings, marked, targets, d, g_d):
+    rings = unfolded(rings)
     n = d.shape[0]
     rows = jnp.arange(n)
     fixed, _ = _seeds(points, rings, marked, targets)

@@ -14,7 +14,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _validate
-from ._rings import Rings
+from ._rings import Rings, unfolded
 
 __all__ = ["TriangleGeometry", "triangle_geometry"]
 
@@ -106,6 +106,7 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
 
 @jax.jit
 def _geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
+    rings = unfolded(rings)
     q = _parts(points, rings)
     ginv = (q.g22 * q.inv_det, -q.g12 * q.inv_det, q.g11 * q.inv_det)
     grad_j = [ginv[0] * a + ginv[1] * b for a, b in zip(q.e1, q.e2, strict=True)]

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 from . import _validate
 from ._geometry import _parts
 from ._matrices import mass_matrix
-from ._rings import Rings
+from ._rings import Rings, unfolded
 
 __all__ = ["integrate", "area", "volume"]
 
@@ -66,6 +66,7 @@ def area(points: jax.Array, rings: Rings) -> jax.Array:
 
 @jax.jit
 def _area(points: jax.Array, rings: Rings) -> jax.Array:
+    rings = unfolded(rings)
     return jnp.sum(_parts(points, rings).area) / 3.0
 
 
@@ -132,6 +133,7 @@ def volume(
 
 @functools.partial(jax.jit, static_argnames="method")
 def _volume(points: jax.Array, rings: Rings, method: str) -> jax.Array:
+    rings = unfolded(rings)
     x = points - jnp.mean(points, axis=0)
     if method == "pca":
         m = mass_matrix(points, rings)

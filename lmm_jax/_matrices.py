@@ -18,7 +18,7 @@ from jax.experimental import sparse as jsparse
 
 from . import _validate
 from ._geometry import _parts
-from ._rings import Rings
+from ._rings import Rings, unfolded
 
 __all__ = ["RingMatrix", "mass_matrix", "stiffness_matrix"]
 
@@ -148,6 +148,7 @@ def mass_matrix(points: jax.Array, rings: Rings, lumped: bool = False) -> RingMa
 
 @functools.partial(jax.jit, static_argnames="lumped")
 def _mass(points: jax.Array, rings: Rings, lumped: bool) -> RingMatrix:
+    rings = unfolded(rings)
     q = _parts(points, rings)
     # The area is already zero where not valid; masking it again is what makes XLA's CPU
     # fusion compute the geometry once for both the diagonal and the off-diagonal (measured
@@ -214,6 +215,7 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
 
 @functools.partial(jax.jit, static_argnames="symmetrize")
 def _stiffness(points: jax.Array, rings: Rings, symmetrize: str) -> RingMatrix:
+    rings = unfolded(rings)
     q = _parts(points, rings)
     # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k); cot is zero
     # on padded and degenerate triangles.

@@ -14,7 +14,7 @@ import jax.numpy as jnp
 
 from . import _validate
 from ._geometry import _parts, safe_divide
-from ._rings import Rings
+from ._rings import Rings, unfolded
 
 __all__ = ["gradient", "divergence", "laplacian"]
 
@@ -50,6 +50,7 @@ def _differences(f, rings):
 
 @jax.jit
 def _gradient(points, rings, f):
+    rings = unfolded(rings)
     q = _parts(points, rings)
     d1, d2 = _differences(f, rings)
     w = [g[..., None] for g in q.area_inverse_metric()]
@@ -87,6 +88,7 @@ def divergence(points: jax.Array, rings: Rings, vector_field: jax.Array) -> jax.
 
 @jax.jit
 def _divergence(points, rings, v):
+    rings = unfolded(rings)
     q = _parts(points, rings)
     w = [g[..., None] for g in q.area_inverse_metric()]
     # sum_d of (v_j - v_i) . e1 and the like, coordinate by coordinate (v is (N, m, n)).
@@ -127,6 +129,7 @@ def laplacian(
 
 @functools.partial(jax.jit, static_argnames="normalized")
 def _laplacian(points, rings, f, normalized):
+    rings = unfolded(rings)
     q = _parts(points, rings)
     d1, d2 = _differences(f, rings)
     # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k).

@@ -108,3 +108,31 @@ def test_padding_slots_have_zero_gradient(ellipsoid):
     assert (~mask).any(), "the fixture should have padded ring slots"
     area = np.asarray(lmm.triangle_geometry(points, rings).area)
     assert np.all(area[~mask] == 0.0)
+
+
+@pytest.mark.parametrize(
+    "name",
+    ["area", "volume", "mass_matrix", "stiffness_matrix", "geometry", "gradient", "divergence"]
+    + ["laplacian", "distance"],
+)
+def test_rings_closed_over_by_jit_stay_opaque(ellipsoid, name):
+    """A loss that closes over the rings makes them constants of the caller's program; every
+    kernel puts them behind an optimization barrier, so that XLA does not fold the gradient's
+    scatters through the constant indices at compile time (8.2 s against 1.9 s for the first
+    call of ``jax.jit(jax.grad(lambda p: mass_matrix(p, rings).sum()))`` at 100k points)."""
+    points, rings = ellipsoid
+    f = jnp.asarray(points[:, 0])
+    kernels = {
+        "area": lambda p: lmm.area(p, rings),
+        "volume": lambda p: lmm.volume(p, rings),
+        "mass_matrix": lambda p: lmm.mass_matrix(p, rings).sum(),
+        "stiffness_matrix": lambda p: f @ (lmm.stiffness_matrix(p, rings) @ f),
+        "geometry": lambda p: lmm.triangle_geometry(p, rings).area.sum(),
+        "gradient": lambda p: lmm.gradient(p, rings, f).sum(),
+        "divergence": lambda p: lmm.divergence(p, rings, p).sum(),
+        "laplacian": lambda p: lmm.laplacian(p, rings, f).sum(),
+        "distance": lambda p: lmm.distance(p, rings, 0).sum(),
+    }
+    program = str(jax.make_jaxpr(jax.grad(kernels[name]))(jnp.asarray(points)))
+    # The distance's custom VJP has a kernel of its own.
+    assert program.count("optimization_barrier") >= (2 if name == "distance" else 1)

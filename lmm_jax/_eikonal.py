@@ -297,6 +297,7 @@ def _solve(points, rings: Rings, fixed, d0, method: str, scheme: str) -> jax.Arr
 @functools.partial(jax.jit, static_argnames=("method", "scheme"))
 def _guarded_solve(points, rings: Rings, marked, targets, method: str, scheme: str):
     rings = unfolded(rings)
+
     # Under jit a non-finite coordinate cannot raise; it must not reach the solver either.
     def solve(p):
         return _solve(p, rings, *_seeds(p, rings, marked, targets), method, scheme)

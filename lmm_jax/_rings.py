@@ -629,8 +629,10 @@ class _RayVotes:
     The passes of :func:`build_rings` rebuild a few rings at a time and vote again on the whole
     cloud. A ray's vote depends only on the triangles its line passes through, so after the
     first call only the rays in a column that a triangle of a changed ring (old or new) meets
-    are cast again; the others keep their votes. The column sizes and the hit tolerance (a
-    twentieth of the median ring edge) are those of the first call. Measured, with the same
+    are cast again; the others keep their votes, and only the triangles that meet those
+    columns are binned (the later calls on the touching spheres below: 0.98 s against 1.19 s
+    binning all). The column sizes and the hit tolerance (a twentieth of the median ring
+    edge) are those of the first call. Measured, with the same
     votes: on two random spheres of 20k points 0.02 apart, six calls take 1.5 s against 3.7 s
     cast in full every time (2.4 against 5.9 s on a loaded machine); on cheburashka, five
     calls take 0.47 s against 0.65 s.
@@ -764,6 +766,16 @@ class _Grid:
         n_u = hi_u - lo_u + 1
         return lo_u, lo_w, n_u, n_u * (hi_w - lo_w + 1)
 
+    def meets(self, box, keys: np.ndarray) -> np.ndarray:
+        """Whether each bounding box meets one of the columns ``keys`` (sorted): per column
+        of the box along ``u``, its columns along ``w`` are one range of keys."""
+        lo_u, lo_w, n_u, per = self.ranges(box)
+        box_of = np.repeat(np.arange(n_u.size), n_u)
+        u = lo_u[box_of] + np.arange(box_of.size) - np.repeat(np.cumsum(n_u) - n_u, n_u)
+        first = (u - self.base[0]) * self.span[1] + (lo_w - self.base[1])[box_of]
+        hit = np.searchsorted(keys, first + (per // n_u)[box_of]) > np.searchsorted(keys, first)
+        return np.bincount(box_of[hit], minlength=n_u.size) > 0
+
 
 def _boxes(v: np.ndarray, plane) -> list:
     """Bounding boxes ``[min_u, min_w, max_u, max_w]`` of triangles ``v`` ``(E, 3, 3)`` in
@@ -800,6 +812,10 @@ class _Columns:
         if long triangles would each meet many. With ``only`` (sorted column keys), only the
         entries of those columns."""
         a, b = [c for c in range(3) if c != d]
+        grid = _Grid(points, d, edge if cell is None else cell)
+        if only is not None:  # the triangles that meet those columns (few after the first call)
+            near = grid.meets(_boxes(v, (a, b)), only)
+            tris, v = tris[near], v[near]
         (u0, u1, u2), (w0, w1, w2) = v[:, :, a].T, v[:, :, b].T
         e1u, e1v, e2u, e2v = u1 - u0, w1 - w0, u2 - u0, w2 - w0
         det = e1u * e2v - e1v * e2u
@@ -807,7 +823,6 @@ class _Columns:
         inv_det = np.zeros_like(det)
         inv_det[crossable] = 1.0 / det[crossable]
         box = [x[crossable] for x in _boxes(v, (a, b))]
-        grid = _Grid(points, d, edge if cell is None else cell)
         while cell is None and grid.ranges(box)[3].sum() > 16 * len(tris):
             grid = _Grid(points, d, 2 * grid.cell)
         entry, key = grid.entries(box)

@@ -759,6 +759,13 @@ def worker(kind: str, points_file: str, repeat: int) -> dict:
             "jax.grad(area)": lambda: jax.grad(lmm.area)(x, rings),
             "jax.grad(volume)": lambda: jax.grad(lmm.volume)(x, rings),
         }
+        # A jitted loss, with the rings as its argument or closed over (then constants of the
+        # program: see "Rings under jit" in the README). Each is a new program to compile.
+        mass_sum = lambda p, r: lmm.mass_matrix(p, r).sum()  # noqa: E731
+        as_argument = jax.jit(jax.grad(mass_sum))
+        closed_over = jax.jit(jax.grad(lambda p: mass_sum(p, rings)))
+        kernels["jit(grad(M.sum)), rings as argument"] = lambda: as_argument(x, rings)
+        kernels["jit(grad(M.sum)), rings closed over"] = lambda: closed_over(x)
         for name, fn in kernels.items():
             times = [timed(lambda fn=fn: jax.block_until_ready(fn()))[1] for _ in range(4)]
             calls.append({"kernel": name, "cold_s": times[0], "warm_s": min(times[1:])})
@@ -956,7 +963,10 @@ def section_speed(quick: bool) -> dict:
             "",
             f"The kernels on the same {raw[0]['n']:,} points, in another fresh subprocess after "
             "`build_rings` (points already on the device): cold = first call (tracing and "
-            "compilation included), warm = best of the next three.",
+            "compilation included), warm = best of the next three. The last two rows are a "
+            "jitted gradient of `mass_matrix(p, rings).sum()`, with the rings as an argument "
+            "of the jitted function or closed over (constants of its program; the kernels' "
+            "optimization barrier keeps XLA from folding them).",
             "",
             md_table(
                 ["kernel", "cold (s)", "warm (s)"],

@@ -966,7 +966,8 @@ def section_speed(quick: bool) -> dict:
             "compilation included), warm = best of the next three. The last two rows are a "
             "jitted gradient of `mass_matrix(p, rings).sum()`, with the rings as an argument "
             "of the jitted function or closed over (constants of its program; the kernels' "
-            "optimization barrier keeps XLA from folding them).",
+            "optimization barrier keeps XLA from folding them). Closed over, the warm call can "
+            "be shorter: XLA computes what depends on the rings alone at compile time.",
             "",
             md_table(
                 ["kernel", "cold (s)", "warm (s)"],

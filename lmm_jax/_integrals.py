@@ -71,10 +71,31 @@ def _area(points: jax.Array, rings: Rings) -> jax.Array:
 
 
 def pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
-    """Unit PCA normals (eq. 1) in R^3, oriented like the ring triangles; ``(N, 3)``.
+    """Unit PCA normals (eq. 1) in R^3, oriented like the ring triangles.
 
-    Differentiable where the two smallest covariance eigenvalues are distinct.
+    The normal at each point is the eigenvector of the smallest eigenvalue of its PCA
+    neighbourhood's covariance (``rings.knn``), with the sign of its ring normal: outward on a
+    closed surface.
+
+    Args:
+        points: ``(N, 3)`` float.
+        rings: from :func:`lmm_jax.build_rings`.
+
+    Returns:
+        ``(N, 3)`` unit vectors in the dtype of ``points``. Differentiable in ``points`` where
+        the two smallest covariance eigenvalues are distinct (the sign is held fixed).
+
+    Raises:
+        ValueError: the cloud is not in R^3.
     """
+    if rings.dim != 3:
+        raise ValueError(f"pca_normals needs a surface in R^3, but points live in R^{rings.dim}")
+    return _pca_normals(_validate.kernel_points(points, rings), rings)
+
+
+@jax.jit
+def _pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
+    rings = unfolded(rings)
     nb = points[rings.knn]
     centred = nb - jnp.mean(nb, axis=1, keepdims=True)
     cov = jnp.einsum("nki,nkj->nij", centred, centred)
@@ -137,7 +158,7 @@ def _volume(points: jax.Array, rings: Rings, method: str) -> jax.Array:
     x = points - jnp.mean(points, axis=0)
     if method == "pca":
         m = mass_matrix(points, rings)
-        return jnp.sum(x * (m @ pca_normals(points, rings))) / 3.0
+        return jnp.sum(x * (m @ _pca_normals(points, rings))) / 3.0
     # Coordinate by coordinate, like the kernels of _geometry; the triangle (i, j, k) spans
     # the tetrahedron x_i . (x_j x x_k) / 6 with the centroid, weighted 1/3. (Written as
     # x_i . (e1 x e2) from the shared edges it is 6x faster, but rounds differently, and

@@ -287,14 +287,14 @@ jax.tree_util.register_dataclass(Rings)
 
 
 def unfolded(rings: Rings) -> Rings:
-    """``rings`` behind an optimization barrier: the first line of every jitted kernel.
+    """``rings`` behind an optimization barrier: the first line of every jitted kernel that
+    reads the ring arrays.
 
     A caller's ``jax.jit`` that closes over the rings (``jax.jit(jax.grad(lambda p:
     loss(p, rings)))``) makes their arrays constants of its program, and XLA then folds at
     compile time everything that depends on them alone, such as the gradient's scatters of a
-    constant cotangent through the ring indices. At 100k points the first call of
-    ``jax.jit(jax.grad(lambda p: mass_matrix(p, rings).sum()))`` took 8.2 s without the
-    barrier and 1.9 s with it; 1.1 s with the rings passed as an argument, where the barrier
+    constant cotangent through the ring indices: seconds of compilation at 100k points (see
+    "Rings under jit" in the README). With the rings passed as an argument the barrier
     changes nothing (warm kernel times the same within 3%).
     """
     return jax.lax.optimization_barrier(rings)
@@ -812,17 +812,19 @@ class _Columns:
         if long triangles would each meet many. With ``only`` (sorted column keys), only the
         entries of those columns."""
         a, b = [c for c in range(3) if c != d]
+        assert only is None or cell is not None, "the columns only of a grid of a given cell"
         grid = _Grid(points, d, edge if cell is None else cell)
+        box = _boxes(v, (a, b))
         if only is not None:  # the triangles that meet those columns (few after the first call)
-            near = grid.meets(_boxes(v, (a, b)), only)
-            tris, v = tris[near], v[near]
+            near = grid.meets(box, only)
+            tris, v, box = tris[near], v[near], [x[near] for x in box]
         (u0, u1, u2), (w0, w1, w2) = v[:, :, a].T, v[:, :, b].T
         e1u, e1v, e2u, e2v = u1 - u0, w1 - w0, u2 - u0, w2 - w0
         det = e1u * e2v - e1v * e2u
         crossable = np.flatnonzero(det != 0)  # a ray along the axis cannot cross edge-on ones
         inv_det = np.zeros_like(det)
         inv_det[crossable] = 1.0 / det[crossable]
-        box = [x[crossable] for x in _boxes(v, (a, b))]
+        box = [x[crossable] for x in box]
         while cell is None and grid.ranges(box)[3].sum() > 16 * len(tris):
             grid = _Grid(points, d, 2 * grid.cell)
         entry, key = grid.entries(box)

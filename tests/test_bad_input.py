@@ -139,7 +139,7 @@ def test_field_shapes_checked(cloud):
         lmm.integrate(cloud, rings, np.ones(300), np.ones(300, complex))
 
 
-def test_volume_needs_closed_surface_in_r3():
+def test_volume_and_normals_need_a_surface_in_r3():
     points = lmm.planar_grid(10)
     rings = lmm.build_rings(points)
     with pytest.raises(ValueError, match="rings are open"):
@@ -147,6 +147,9 @@ def test_volume_needs_closed_surface_in_r3():
     sphere = lmm.icosphere(4)
     with pytest.raises(ValueError, match="method"):
         lmm.volume(sphere, lmm.build_rings(sphere), method="voronoi")
+    flat = points[:, :2]
+    with pytest.raises(ValueError, match="pca_normals needs a surface in R\\^3"):
+        lmm.pca_normals(flat, lmm.build_rings(flat))
 
 
 def test_degenerate_neighbourhoods():

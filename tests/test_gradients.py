@@ -112,19 +112,30 @@ def test_padding_slots_have_zero_gradient(ellipsoid):
 
 @pytest.mark.parametrize(
     "name",
-    ["area", "volume", "mass_matrix", "stiffness_matrix", "geometry", "gradient", "divergence"]
-    + ["laplacian", "distance"],
+    [
+        "area",
+        "volume",
+        "pca_normals",
+        "mass_matrix",
+        "stiffness_matrix",
+        "geometry",
+        "gradient",
+        "divergence",
+        "laplacian",
+        "distance",
+    ],
 )
 def test_rings_closed_over_by_jit_stay_opaque(ellipsoid, name):
     """A loss that closes over the rings makes them constants of the caller's program; every
     kernel puts them behind an optimization barrier, so that XLA does not fold the gradient's
-    scatters through the constant indices at compile time (8.2 s against 1.9 s for the first
-    call of ``jax.jit(jax.grad(lambda p: mass_matrix(p, rings).sum()))`` at 100k points)."""
+    scatters through the constant indices at compile time (seconds at 100k points; see
+    "Rings under jit" in the README)."""
     points, rings = ellipsoid
     f = jnp.asarray(points[:, 0])
     kernels = {
         "area": lambda p: lmm.area(p, rings),
         "volume": lambda p: lmm.volume(p, rings),
+        "pca_normals": lambda p: lmm.pca_normals(p, rings).sum(),
         "mass_matrix": lambda p: lmm.mass_matrix(p, rings).sum(),
         "stiffness_matrix": lambda p: f @ (lmm.stiffness_matrix(p, rings) @ f),
         "geometry": lambda p: lmm.triangle_geometry(p, rings).area.sum(),

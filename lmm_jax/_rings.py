@@ -809,10 +809,10 @@ class _Columns:
     def build(cls, points, tris, v, edge: float, d: int, cell=None, only=None) -> _Columns:
         """Columns along axis ``d`` for the triangles ``tris`` (their corners ``v``,
         ``(E, 3, 3)``), of side ``cell``: by default the median ring edge ``edge``, or coarser
-        if long triangles would each meet many. With ``only`` (sorted column keys), only the
-        entries of those columns."""
+        if long triangles would each meet many. With ``only`` (sorted column keys of a grid of
+        side ``cell``, which must then be given), only the entries of those columns."""
         a, b = [c for c in range(3) if c != d]
-        assert only is None or cell is not None, "the columns only of a grid of a given cell"
+        assert only is None or cell is not None, "only= needs the cell that numbered its keys"
         grid = _Grid(points, d, edge if cell is None else cell)
         box = _boxes(v, (a, b))
         if only is not None:  # the triangles that meet those columns (few after the first call)

@@ -628,12 +628,15 @@ class _RayVotes:
     """The votes of :func:`_ray_votes` for successive ring sets of one cloud.
 
     The passes of :func:`build_rings` rebuild a few rings at a time and vote again on the whole
-    cloud. A ray's vote depends only on the triangles its line passes through, so after the
-    first call only the rays in a column that a triangle of a changed ring (old or new) meets
-    are cast again; the others keep their votes, and only the triangles that meet those
-    columns are binned (the later calls on the touching spheres below: 0.98 s against 1.19 s
-    binning all). The column sizes and the hit tolerance (a twentieth of the median ring
-    edge) are those of the first call. Measured, with the same
+    cloud. A ray's vote depends only on the triangles its line passes through (other than its
+    point's own) and on its point's ring normal, so after the first call only the rays that
+    pass through a triangle of a changed ring (old or new), or start at a changed ring's
+    point, are cast again; the others keep their votes. They are found among the rays in the
+    columns that those triangles meet, and only the triangles that meet those columns are
+    binned (the later calls on the touching spheres below: 0.68 s against 1.19 s casting all
+    rays in those columns against all triangles; on cheburashka 0.21 against 0.33 s). The
+    column sizes and the hit tolerance (a twentieth of the median ring edge) are those of the
+    first call. Measured, with the same
     votes: on two random spheres of 20k points 0.02 apart, six calls take 1.5 s against 3.7 s
     cast in full every time (2.4 against 5.9 s on a loaded machine); on cheburashka, five
     calls take 0.47 s against 0.65 s.
@@ -664,7 +667,8 @@ class _RayVotes:
             # The triangles of the changed rings, before and after. Their columns hold the
             # rays from those rings' points too (each is a corner of its triangles).
             touched = np.concatenate([new[changed], old[changed]]).reshape(-1, 3)
-            touched = touched[touched[:, 0] >= 0]
+            # As sorted triples, like ``t``: their columns then hold the same data.
+            touched = np.sort(touched[touched[:, 0] >= 0], axis=1)
         votes = np.zeros(n_pts, np.int64)
         new_state = []
         # Along each frame's axes: its coordinates are the cloud's.
@@ -682,6 +686,12 @@ class _RayVotes:
                     grid = _Grid(turned, d, cell)
                     hot = _sorted_unique(grid.entries(_boxes(turned[touched], grid.plane))[1])
                     cast = rays[_isin_sorted(grid.key(turned[rays]), hot)]
+                    if cast.size:  # of those, a ray through a changed triangle, or whose
+                        # own triangles changed (it may have become steep)
+                        changes = _Columns.build(
+                            turned, touched, turned[touched], self.edge, d, cell
+                        )
+                        cast = cast[changes.crossed(cast) | _isin_sorted(cast, changed)]
                     only = _sorted_unique(grid.key(turned[cast]))
                 if cast.size:
                     columns = _Columns.build(turned, t, v, self.edge, d, cell, only)
@@ -839,9 +849,9 @@ class _Columns:
         data, corners = flat.take(tri, axis=1), tris.T.take(tri, axis=1)
         return cls(points, d, grid, edge, key[srt], data, corners)
 
-    def votes(self, rows: np.ndarray) -> np.ndarray:
-        """+1 / -1 / 0 for the rays from ``rows`` along the axis: outside above and inside
-        below / the reverse / neither."""
+    def _hits(self, rows: np.ndarray):
+        """The hits of the rays from ``rows`` on triangles other than their points' own: the
+        ray of each (its index in ``rows``), its entry and its barycentric ``s, r``."""
         a, b = self.grid.plane
         q = self.points[rows]
         qkey = self.grid.key(q)
@@ -849,7 +859,7 @@ class _Columns:
         n_cand = np.searchsorted(self.key, qkey, side="right") - start
         ray = np.repeat(np.arange(rows.size), n_cand)
         ent = np.repeat(start - (np.cumsum(n_cand) - n_cand), n_cand) + np.arange(ray.size)
-        ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2 = self.data.take(ent, axis=1)
+        ou, ov, e1u, e1v, e2u, e2v, inv_det = self.data[:7].take(ent, axis=1)
         # Barycentric coordinates of the ray's foot in the triangle's projection.
         fu, fv = np.repeat(q[:, a], n_cand) - ou, np.repeat(q[:, b], n_cand) - ov
         s = (fu * e2v - fv * e2u) * inv_det
@@ -857,11 +867,23 @@ class _Columns:
         hit = np.flatnonzero((s >= 0) & (r >= 0) & (s + r <= 1))
         own, corners = rows.take(ray.take(hit)), self.corners.take(ent.take(hit), axis=1)
         hit = hit[(corners != own).all(axis=0)]  # not the point's own triangles
-        ray = ray.take(hit)
+        return ray.take(hit), ent.take(hit), s.take(hit), r.take(hit)
+
+    def crossed(self, rows: np.ndarray) -> np.ndarray:
+        """Whether the rays from ``rows`` pass through one of the triangles."""
+        out = np.zeros(rows.size, bool)
+        out[self._hits(rows)[0]] = True
+        return out
+
+    def votes(self, rows: np.ndarray) -> np.ndarray:
+        """+1 / -1 / 0 for the rays from ``rows`` along the axis: outside above and inside
+        below / the reverse / neither."""
+        ray, ent, s, r = self._hits(rows)
+        z0, z1, z2 = self.data[7:].take(ent, axis=1)
         # Hits at one height are one crossing (triangles of different rings over one place);
         # the two faces of a thin part are much farther apart than the tolerance.
-        height = z0.take(hit) + s.take(hit) * z1.take(hit) + r.take(hit) * z2.take(hit)
-        height -= q[:, self.d].take(ray)
+        height = z0 + s * z1 + r * z2
+        height -= self.points[rows, self.d].take(ray)
         srt = np.lexsort((height, ray))
         ray, height = ray[srt], height[srt]
         above = height > 0

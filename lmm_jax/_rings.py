@@ -633,8 +633,8 @@ class _RayVotes:
     pass through a triangle of a changed ring (old or new), or start at a changed ring's
     point, are cast again; the others keep their votes. They are found among the rays in the
     columns that those triangles meet, and only the triangles that meet those columns are
-    binned (the later calls on the touching spheres below: 0.68 s against 1.19 s casting all
-    rays in those columns against all triangles; on cheburashka 0.21 against 0.33 s). The
+    binned (the later calls on the touching spheres below: 0.67 s against 0.92 s casting all
+    rays in those columns against all triangles; on cheburashka 0.21 against 0.23 s). The
     column sizes and the hit tolerance (a twentieth of the median ring edge) are those of the
     first call. Measured, with the same
     votes: on two random spheres of 20k points 0.02 apart, six calls take 1.5 s against 3.7 s

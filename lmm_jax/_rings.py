@@ -636,10 +636,9 @@ class _RayVotes:
     binned (the later calls on the touching spheres below: 0.67 s against 0.92 s casting all
     rays in those columns against all triangles; on cheburashka 0.21 against 0.23 s). The
     column sizes and the hit tolerance (a twentieth of the median ring edge) are those of the
-    first call. Measured, with the same
-    votes: on two random spheres of 20k points 0.02 apart, six calls take 1.5 s against 3.7 s
-    cast in full every time (2.4 against 5.9 s on a loaded machine); on cheburashka, five
-    calls take 0.47 s against 0.65 s.
+    first call. Measured, with the same votes: on two random spheres of 20k points 0.02
+    apart, six calls take 1.25 s against 3.56 s cast in full every time; on cheburashka, five
+    calls take 0.33 s against 0.53 s.
     """
 
     def __init__(self, points: np.ndarray):

@@ -631,10 +631,10 @@ class _RayVotes:
     cloud. A ray's vote depends only on the triangles its line passes through (other than its
     point's own) and on its point's ring normal, so after the first call only the rays that
     pass through a triangle of a changed ring (old or new), or start at a changed ring's
-    point, are cast again; the others keep their votes. They are found among the rays in the
-    columns that those triangles meet, and only the triangles that meet those columns are
-    binned (the later calls on the touching spheres below: 0.67 s against 0.92 s casting all
-    rays in those columns against all triangles; on cheburashka 0.21 against 0.23 s). The
+    point, are cast again; the others keep their votes, and only the triangles that meet the
+    columns of those rays are binned (the later calls on the touching spheres below: 0.67 s
+    against 0.92 s casting all rays in the columns of changed triangles against all
+    triangles; on cheburashka 0.21 against 0.23 s). The
     column sizes and the hit tolerance (a twentieth of the median ring edge) are those of the
     first call. Measured, with the same votes: on two random spheres of 20k points 0.02
     apart, six calls take 1.25 s against 3.56 s cast in full every time; on cheburashka, five
@@ -663,8 +663,7 @@ class _RayVotes:
                 for x in (listed, old)
             )
             changed = np.flatnonzero((new != old).any(axis=(1, 2)))
-            # The triangles of the changed rings, before and after. Their columns hold the
-            # rays from those rings' points too (each is a corner of its triangles).
+            # The triangles of the changed rings, before and after.
             touched = np.concatenate([new[changed], old[changed]]).reshape(-1, 3)
             # As sorted triples, like ``t``: their columns then hold the same data.
             touched = np.sort(touched[touched[:, 0] >= 0], axis=1)
@@ -681,17 +680,14 @@ class _RayVotes:
                 if cell is None:  # no votes yet along this axis
                     cast, only = rays, None
                     raw = np.zeros(n_pts, np.int64)
+                elif changed.size:
+                    # A ray through a changed triangle, or from a changed ring's point (whose
+                    # normal, and so which of its rays are steep, may have changed).
+                    changes = _Columns.build(turned, touched, turned[touched], self.edge, d, cell)
+                    cast = rays[changes.crossed(rays) | _isin_sorted(rays, changed)]
+                    only = _sorted_unique(changes.grid.key(turned[cast]))
                 else:
-                    grid = _Grid(turned, d, cell)
-                    hot = _sorted_unique(grid.entries(_boxes(turned[touched], grid.plane))[1])
-                    cast = rays[_isin_sorted(grid.key(turned[rays]), hot)]
-                    if cast.size:  # of those, a ray through a changed triangle, or whose
-                        # own triangles changed (it may have become steep)
-                        changes = _Columns.build(
-                            turned, touched, turned[touched], self.edge, d, cell
-                        )
-                        cast = cast[changes.crossed(cast) | _isin_sorted(cast, changed)]
-                    only = _sorted_unique(grid.key(turned[cast]))
+                    cast = rays[:0]
                 if cast.size:
                     columns = _Columns.build(turned, t, v, self.edge, d, cell, only)
                     raw[cast] = np.concatenate(_in_blocks(columns.votes, cast.size, cast))
@@ -742,6 +738,12 @@ def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
     return sorted_b[at] == a
 
 
+def _runs(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For consecutive runs of ``counts`` items: the run of each item and its place in it."""
+    run = np.repeat(np.arange(counts.size), counts)
+    return run, np.arange(run.size) - np.repeat(np.cumsum(counts) - counts, counts)
+
+
 class _Grid:
     """Square columns of side ``cell`` along axis ``d`` over the whole cloud ``points``."""
 
@@ -763,10 +765,8 @@ class _Grid:
         """``(triangle, column)`` pairs of the columns that bounding boxes (:func:`_boxes`)
         meet."""
         lo_u, lo_w, n_u, per = self.ranges(box)
-        entry = np.repeat(np.arange(per.size), per)
-        k_w, k_u = np.divmod(
-            np.arange(entry.size) - np.repeat(np.cumsum(per) - per, per), n_u[entry]
-        )
+        entry, k = _runs(per)
+        k_w, k_u = np.divmod(k, n_u[entry])
         key = (lo_u[entry] + k_u - self.base[0]) * self.span[1] + (lo_w[entry] + k_w - self.base[1])
         return entry, key
 
@@ -780,8 +780,8 @@ class _Grid:
         """Whether each bounding box meets one of the columns ``keys`` (sorted): per column
         of the box along ``u``, its columns along ``w`` are one range of keys."""
         lo_u, lo_w, n_u, per = self.ranges(box)
-        box_of = np.repeat(np.arange(n_u.size), n_u)
-        u = lo_u[box_of] + np.arange(box_of.size) - np.repeat(np.cumsum(n_u) - n_u, n_u)
+        box_of, k = _runs(n_u)
+        u = lo_u[box_of] + k
         first = (u - self.base[0]) * self.span[1] + (lo_w - self.base[1])[box_of]
         hit = np.searchsorted(keys, first + (per // n_u)[box_of]) > np.searchsorted(keys, first)
         return np.bincount(box_of[hit], minlength=n_u.size) > 0
@@ -856,8 +856,8 @@ class _Columns:
         qkey = self.grid.key(q)
         start = np.searchsorted(self.key, qkey)
         n_cand = np.searchsorted(self.key, qkey, side="right") - start
-        ray = np.repeat(np.arange(rows.size), n_cand)
-        ent = np.repeat(start - (np.cumsum(n_cand) - n_cand), n_cand) + np.arange(ray.size)
+        ray, k = _runs(n_cand)
+        ent = start[ray] + k
         ou, ov, e1u, e1v, e2u, e2v, inv_det = self.data[:7].take(ent, axis=1)
         # Barycentric coordinates of the ray's foot in the triangle's projection.
         fu, fv = np.repeat(q[:, a], n_cand) - ou, np.repeat(q[:, b], n_cand) - ov

@@ -631,19 +631,21 @@ class _RayVotes:
     cloud. A ray's vote depends only on the triangles its line passes through (other than its
     point's own) and on its point's ring normal, so after the first call only the rays that
     pass through a triangle of a changed ring (old or new), or start at a changed ring's
-    point, are cast again; the others keep their votes, and only the triangles that meet the
-    columns of those rays are binned (the later calls on the touching spheres below: 0.67 s
-    against 0.92 s casting all rays in the columns of changed triangles against all
-    triangles; on cheburashka 0.21 against 0.23 s). The
-    column sizes and the hit tolerance (a twentieth of the median ring edge) are those of the
-    first call. Measured, with the same votes: on two random spheres of 20k points 0.02
-    apart, six calls take 1.25 s against 3.56 s cast in full every time; on cheburashka, five
-    calls take 0.33 s against 0.53 s.
+    point, are cast again; the others keep their votes. Those rays are cast against the
+    first call's columns, less the triangles gone since, and the columns of the triangles
+    added since: no later call bins the whole cloud again. The column sizes and the hit
+    tolerance (a twentieth of the median ring edge) are those of the first call. Measured,
+    with the same votes: on two random spheres of 20k points 0.02 apart, six calls take 1.04 s
+    against 3.79 s cast in full every time (the five later ones 0.38 s, against 0.74 s binning
+    every triangle that meets a recast ray's column); on cheburashka, five calls take 0.26 s
+    against 0.51 s (the later ones 0.17 s against 0.21 s).
     """
 
     def __init__(self, points: np.ndarray):
         self.points = points
-        self.last = None  # the last call's triangles by ring, and per axis (cell, votes)
+        # The last call's triangles by ring and per axis (votes, lean columns of the triangles
+        # they were first cast against); the cloud in each frame of _RAY_FRAMES.
+        self.last = self.turned = None
 
     def __call__(self, tris, mask, normal=None) -> np.ndarray:
         points, n_pts = self.points, len(self.points)
@@ -654,7 +656,8 @@ class _RayVotes:
         listed = np.where(mask[..., None], tris, -1)  # the triangles of each ring, -1 padded
         if self.last is None:
             self.edge = float(np.median(np.linalg.norm(points[t[:, 1]] - points[t[:, 0]], axis=1)))
-            state = None
+            self.turned = [points @ frame.T for frame in _RAY_FRAMES]
+            state = [(None, None)] * (3 * len(_RAY_FRAMES))
         else:
             old, state = self.last
             width = max(listed.shape[1], old.shape[1])
@@ -667,32 +670,41 @@ class _RayVotes:
             touched = np.concatenate([new[changed], old[changed]]).reshape(-1, 3)
             # As sorted triples, like ``t``: their columns then hold the same data.
             touched = np.sort(touched[touched[:, 0] >= 0], axis=1)
+        since = {}  # per set of triangles first cast against: those still in t, those added
         votes = np.zeros(n_pts, np.int64)
         new_state = []
-        # Along each frame's axes: its coordinates are the cloud's.
-        for f, frame in enumerate(_RAY_FRAMES):
-            turned, turned_normal = points @ frame.T, normal @ frame.T
+        for f, turned in enumerate(self.turned):
+            turned_normal = normal @ _RAY_FRAMES[f].T
             steep = (np.abs(turned_normal) >= 0.5 * length) & (length > 0)
-            v = turned[t]  # (E, 3, 3)
+            v = None  # the corners of ``t`` in this frame, once needed
             for d in range(3):
                 rays = np.flatnonzero(steep[:, d])
-                cell, raw = (None, None) if state is None else state[3 * f + d]
-                if cell is None:  # no votes yet along this axis
-                    cast, only = rays, None
+                raw, base = state[3 * f + d]
+                if base is None:  # no votes yet along this axis: all rays, all triangles
                     raw = np.zeros(n_pts, np.int64)
+                    if rays.size:
+                        v = turned[t] if v is None else v
+                        columns = _Columns.build(turned, t, self.edge, d, v=v)
+                        raw[rays] = np.concatenate(_in_blocks(columns.votes, rays.size, rays))
+                        base = columns.lean()
                 elif changed.size:
                     # A ray through a changed triangle, or from a changed ring's point (whose
                     # normal, and so which of its rays are steep, may have changed).
-                    changes = _Columns.build(turned, touched, turned[touched], self.edge, d, cell)
+                    cell = base.grid.cell
+                    changes = _Columns.build(turned, touched, self.edge, d, cell)
                     cast = rays[changes.crossed(rays) | _isin_sorted(rays, changed)]
-                    only = _sorted_unique(changes.grid.key(turned[cast]))
-                else:
-                    cast = rays[:0]
-                if cast.size:
-                    columns = _Columns.build(turned, t, v, self.edge, d, cell, only)
-                    raw[cast] = np.concatenate(_in_blocks(columns.votes, cast.size, cast))
-                    cell = columns.grid.cell
-                new_state.append((cell, raw))
+                    if cast.size:
+                        if id(base.tris) not in since:
+                            since[id(base.tris)] = _rows_in(base.tris, t, n_pts)
+                        alive, added = since[id(base.tris)]
+                        extra = _Columns.build(turned, t[added], self.edge, d, cell)
+
+                        def cast_rays(rows, base=base, alive=alive, extra=extra):
+                            hits = zip(base.hits(rows, alive), extra.hits(rows), strict=True)
+                            return _parity(rows.size, *map(np.concatenate, hits), self.edge)
+
+                        raw[cast] = np.concatenate(_in_blocks(cast_rays, cast.size, cast))
+                new_state.append((raw, base))
                 votes[rays] += np.where(turned_normal[rays, d] > 0, raw[rays], -raw[rays])
         self.last = listed, new_state
         return np.sign(votes)
@@ -738,6 +750,22 @@ def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
     return sorted_b[at] == a
 
 
+def _rows_in(a: np.ndarray, b: np.ndarray, n_pts: int) -> tuple[np.ndarray, np.ndarray]:
+    """For two sets of triangles, sorted triples in lexicographic order ``(M, 3)`` and
+    ``(L, 3)`` of ``n_pts`` points: which of ``a`` are in ``b``, and which of ``b`` are not
+    in ``a``."""
+    if n_pts < 2**21:  # one integer key per triple, as in :func:`_triangle_groups`
+        ka, kb = ((t[:, 0] * n_pts + t[:, 1]) * n_pts + t[:, 2] for t in (a, b))
+        return _isin_sorted(ka, kb), ~_isin_sorted(kb, ka)
+    both = np.concatenate([a, b])
+    order = np.lexsort(both.T[::-1])  # stable: of two equal triples, the one of ``a`` first
+    rows = both[order]
+    pair = np.flatnonzero((rows[1:] == rows[:-1]).all(axis=1))
+    in_b, in_a = np.zeros(len(a), bool), np.zeros(len(b), bool)
+    in_b[order[pair]], in_a[order[pair + 1] - len(a)] = True, True
+    return in_b, ~in_a
+
+
 def _runs(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """For consecutive runs of ``counts`` items: the run of each item and its place in it."""
     run = np.repeat(np.arange(counts.size), counts)
@@ -776,16 +804,6 @@ class _Grid:
         n_u = hi_u - lo_u + 1
         return lo_u, lo_w, n_u, n_u * (hi_w - lo_w + 1)
 
-    def meets(self, box, keys: np.ndarray) -> np.ndarray:
-        """Whether each bounding box meets one of the columns ``keys`` (sorted): per column
-        of the box along ``u``, its columns along ``w`` are one range of keys."""
-        lo_u, lo_w, n_u, per = self.ranges(box)
-        box_of, k = _runs(n_u)
-        u = lo_u[box_of] + k
-        first = (u - self.base[0]) * self.span[1] + (lo_w - self.base[1])[box_of]
-        hit = np.searchsorted(keys, first + (per // n_u)[box_of]) > np.searchsorted(keys, first)
-        return np.bincount(box_of[hit], minlength=n_u.size) > 0
-
 
 def _boxes(v: np.ndarray, plane) -> list:
     """Bounding boxes ``[min_u, min_w, max_u, max_w]`` of triangles ``v`` ``(E, 3, 3)`` in
@@ -796,61 +814,88 @@ def _boxes(v: np.ndarray, plane) -> list:
     ]
 
 
+def _triangle_data(v: np.ndarray, d: int) -> np.ndarray:
+    """``(10, E)`` what the hit test along axis ``d`` needs of triangles ``v`` ``(E, 3, 3)``:
+    in the plane across the axis the origin ``ou, ov``, edges ``e1``, ``e2`` and inverse
+    determinant (0 for a triangle seen edge-on), and the heights ``z0, z1 - z0, z2 - z0``."""
+    a, b = (c for c in range(3) if c != d)
+    (u0, u1, u2), (w0, w1, w2), (z0, z1, z2) = v[:, :, a].T, v[:, :, b].T, v[:, :, d].T
+    e1u, e1v, e2u, e2v = u1 - u0, w1 - w0, u2 - u0, w2 - w0
+    det = e1u * e2v - e1v * e2u
+    inv_det = np.divide(1.0, det, out=np.zeros_like(det), where=det != 0)
+    return np.stack([u0, w0, e1u, e1v, e2u, e2v, inv_det, z0, z1 - z0, z2 - z0])
+
+
+def _parity(n_rays: int, ray: np.ndarray, height: np.ndarray, edge: float) -> np.ndarray:
+    """+1 / -1 / 0 for ``n_rays`` rays with hits ``ray`` at ``height`` above their points:
+    outside above and inside below / the reverse / neither."""
+    # Hits at one height are one crossing (triangles of different rings over one place); the
+    # two faces of a thin part are much farther apart than the tolerance.
+    srt = np.lexsort((height, ray))
+    ray, height = ray[srt], height[srt]
+    above = height > 0
+    crossing = np.ones(ray.size, bool)
+    crossing[1:] = (
+        (ray[1:] != ray[:-1]) | (above[1:] != above[:-1]) | (np.diff(height) > _SAME_HEIGHT * edge)
+    )
+    odd_up = np.bincount(ray[crossing & above], minlength=n_rays) % 2 == 1
+    odd_down = np.bincount(ray[crossing & ~above], minlength=n_rays) % 2 == 1
+    return (~odd_up & odd_down).astype(np.int64) - (odd_up & ~odd_down)
+
+
 @dataclasses.dataclass
 class _Columns:
     """Triangles binned by the columns of a :class:`_Grid`, for the rays of :func:`_ray_votes`.
 
-    Each triangle is in the columns its bounding box meets. The entries (column, triangle) are
-    sorted by column, and each carries its triangle's data in the plane across the axis
-    (origin ``ou, ov``, edges ``e1``, ``e2``, inverse determinant; heights ``z``) and its
-    corners, so that the candidates of a ray are one contiguous run of entries: gathering runs
-    instead of scattered triangles made the votes a fifth faster on cheburashka.
+    Each triangle of ``tris`` is in the columns its bounding box meets. The entries (column,
+    triangle) are sorted by column, so that the candidates of a ray are one contiguous run of
+    entries, and each carries its triangle's :func:`_triangle_data` and corners: gathering
+    runs instead of scattered triangles made the votes a fifth faster on cheburashka. A lean
+    copy (:meth:`lean`) keeps only the triangle of each entry and computes the data of the
+    few candidates of later calls from the corners, to the same bits.
     """
 
-    points: np.ndarray
+    points: np.ndarray  # the cloud in the frame of the axis
     d: int
     grid: _Grid
     edge: float
+    tris: np.ndarray  # (E, 3) the triangles binned
     key: np.ndarray  # the sorted column of each entry
-    data: np.ndarray  # (10, C): ou, ov, e1u, e1v, e2u, e2v, inv_det, z0, z1, z2 by entry
-    corners: np.ndarray  # (3, C): the triangle's points by entry
+    tri: np.ndarray  # the triangle of each entry, a row of ``tris``
+    data: np.ndarray | None  # (10, C) the triangle's data by entry (None: lean)
+    corners: np.ndarray | None  # (3, C) the triangle's points by entry (None: lean)
 
     @classmethod
-    def build(cls, points, tris, v, edge: float, d: int, cell=None, only=None) -> _Columns:
-        """Columns along axis ``d`` for the triangles ``tris`` (their corners ``v``,
-        ``(E, 3, 3)``), of side ``cell``: by default the median ring edge ``edge``, or coarser
-        if long triangles would each meet many. With ``only`` (sorted column keys of a grid of
-        side ``cell``, which must then be given), only the entries of those columns."""
-        a, b = [c for c in range(3) if c != d]
-        assert only is None or cell is not None, "only= needs the cell that numbered its keys"
+    def build(cls, points, tris, edge: float, d: int, cell=None, v=None) -> _Columns:
+        """Columns along axis ``d`` for the triangles ``tris`` ``(E, 3)`` of ``points`` (their
+        corners ``v`` ``(E, 3, 3)``, if at hand), of side ``cell``: by default the median ring
+        edge ``edge``, or coarser if long triangles would each meet many."""
+        v = points[tris] if v is None else v
         grid = _Grid(points, d, edge if cell is None else cell)
-        box = _boxes(v, (a, b))
-        if only is not None:  # the triangles that meet those columns (few after the first call)
-            near = grid.meets(box, only)
-            tris, v, box = tris[near], v[near], [x[near] for x in box]
-        (u0, u1, u2), (w0, w1, w2) = v[:, :, a].T, v[:, :, b].T
-        e1u, e1v, e2u, e2v = u1 - u0, w1 - w0, u2 - u0, w2 - w0
-        det = e1u * e2v - e1v * e2u
-        crossable = np.flatnonzero(det != 0)  # a ray along the axis cannot cross edge-on ones
-        inv_det = np.zeros_like(det)
-        inv_det[crossable] = 1.0 / det[crossable]
-        box = [x[crossable] for x in box]
+        flat = _triangle_data(v, d)
+        crossable = np.flatnonzero(flat[6] != 0)  # a ray along the axis cannot cross edge-on
+        box = [x[crossable] for x in _boxes(v, grid.plane)]
         while cell is None and grid.ranges(box)[3].sum() > 16 * len(tris):
             grid = _Grid(points, d, 2 * grid.cell)
         entry, key = grid.entries(box)
-        if only is not None:
-            keep = _isin_sorted(key, only)
-            entry, key = entry[keep], key[keep]
         srt = np.argsort(key)  # the order within a column does not matter
         tri = crossable[entry[srt]]
-        z0 = v[:, 0, d]
-        flat = np.stack([u0, w0, e1u, e1v, e2u, e2v, inv_det, z0, v[:, 1, d] - z0, v[:, 2, d] - z0])
         data, corners = flat.take(tri, axis=1), tris.T.take(tri, axis=1)
-        return cls(points, d, grid, edge, key[srt], data, corners)
+        return cls(points, d, grid, edge, tris, key[srt], tri, data, corners)
 
-    def _hits(self, rows: np.ndarray):
-        """The hits of the rays from ``rows`` on triangles other than their points' own: the
-        ray of each (its index in ``rows``), its entry and its barycentric ``s, r``."""
+    def lean(self) -> _Columns:
+        """A copy without the data and corners by entry, its integers in 32 bits where they fit."""
+        key, tri = self.key, self.tri
+        if self.grid.span[0] * self.grid.span[1] < 2**31:
+            key = key.astype(np.int32)
+        if len(self.tris) < 2**31:
+            tri = tri.astype(np.int32)
+        return dataclasses.replace(self, key=key, tri=tri, data=None, corners=None)
+
+    def hits(self, rows: np.ndarray, alive: np.ndarray | None = None):
+        """The hits of the rays from ``rows`` on triangles other than their points' own (with
+        ``alive`` ``(E,)``, only on those it marks): the ray of each (its index in ``rows``)
+        and the height of the hit above the ray's point."""
         a, b = self.grid.plane
         q = self.points[rows]
         qkey = self.grid.key(q)
@@ -858,43 +903,36 @@ class _Columns:
         n_cand = np.searchsorted(self.key, qkey, side="right") - start
         ray, k = _runs(n_cand)
         ent = start[ray] + k
-        ou, ov, e1u, e1v, e2u, e2v, inv_det = self.data[:7].take(ent, axis=1)
+        fu, fv = np.repeat(q[:, a], n_cand), np.repeat(q[:, b], n_cand)
+        if alive is not None:
+            keep = np.flatnonzero(alive.take(self.tri.take(ent)))
+            ray, ent, fu, fv = ray.take(keep), ent.take(keep), fu.take(keep), fv.take(keep)
+        data, corners = self.data, self.corners
+        if data is None:  # lean: the candidates' data from their triangles' corners
+            corners = self.tris.take(self.tri.take(ent), axis=0).T
+            data, ent = _triangle_data(self.points[corners.T], self.d), np.arange(ent.size)
+        ou, ov, e1u, e1v, e2u, e2v, inv_det = data[:7].take(ent, axis=1)
         # Barycentric coordinates of the ray's foot in the triangle's projection.
-        fu, fv = np.repeat(q[:, a], n_cand) - ou, np.repeat(q[:, b], n_cand) - ov
+        fu, fv = fu - ou, fv - ov
         s = (fu * e2v - fv * e2u) * inv_det
         r = (e1u * fv - e1v * fu) * inv_det
         hit = np.flatnonzero((s >= 0) & (r >= 0) & (s + r <= 1))
-        own, corners = rows.take(ray.take(hit)), self.corners.take(ent.take(hit), axis=1)
-        hit = hit[(corners != own).all(axis=0)]  # not the point's own triangles
-        return ray.take(hit), ent.take(hit), s.take(hit), r.take(hit)
+        own = rows.take(ray.take(hit))
+        hit = hit[(corners.take(ent.take(hit), axis=1) != own).all(axis=0)]
+        ray, ent, s, r = ray.take(hit), ent.take(hit), s.take(hit), r.take(hit)
+        z0, z1, z2 = data[7:].take(ent, axis=1)
+        height = z0 + s * z1 + r * z2
+        return ray, height - self.points[rows, self.d].take(ray)
 
     def crossed(self, rows: np.ndarray) -> np.ndarray:
         """Whether the rays from ``rows`` pass through one of the triangles."""
         out = np.zeros(rows.size, bool)
-        out[self._hits(rows)[0]] = True
+        out[self.hits(rows)[0]] = True
         return out
 
     def votes(self, rows: np.ndarray) -> np.ndarray:
-        """+1 / -1 / 0 for the rays from ``rows`` along the axis: outside above and inside
-        below / the reverse / neither."""
-        ray, ent, s, r = self._hits(rows)
-        z0, z1, z2 = self.data[7:].take(ent, axis=1)
-        # Hits at one height are one crossing (triangles of different rings over one place);
-        # the two faces of a thin part are much farther apart than the tolerance.
-        height = z0 + s * z1 + r * z2
-        height -= self.points[rows, self.d].take(ray)
-        srt = np.lexsort((height, ray))
-        ray, height = ray[srt], height[srt]
-        above = height > 0
-        crossing = np.ones(ray.size, bool)
-        crossing[1:] = (
-            (ray[1:] != ray[:-1])
-            | (above[1:] != above[:-1])
-            | (np.diff(height) > _SAME_HEIGHT * self.edge)
-        )
-        odd_up = np.bincount(ray[crossing & above], minlength=rows.size) % 2 == 1
-        odd_down = np.bincount(ray[crossing & ~above], minlength=rows.size) % 2 == 1
-        return (~odd_up & odd_down).astype(np.int64) - (odd_up & ~odd_down)
+        """The :func:`_parity` votes of the rays from ``rows`` along the axis."""
+        return _parity(rows.size, *self.hits(rows), self.edge)
 
 
 # --------------------------------------------------------------------------------------------

@@ -285,10 +285,17 @@ def test_ray_votes_tell_outside_from_inside(ico10):
 
 
 def test_ray_votes_of_changed_rings_are_those_cast_in_full():
-    """:class:`_RayVotes` casts again only the rays that changed rings can reach; each call
-    must equal the votes cast in full on the same rings, and both ways of listing the
-    triangles once (by one integer key below 2**21 points, by three above) must agree."""
-    from lmm_jax._rings import _ray_votes, _RayVotes, _triangle_groups, _unique_triangles
+    """:class:`_RayVotes` casts again only the rays that changed rings can reach, against the
+    triangles of the first call less those gone plus those added; each call must equal the
+    votes cast in full on the same rings, and both ways of listing and matching the
+    triangles (by one integer key below 2**21 points, by three above) must agree."""
+    from lmm_jax._rings import (
+        _ray_votes,
+        _RayVotes,
+        _rows_in,
+        _triangle_groups,
+        _unique_triangles,
+    )
 
     a = lmm.random_sphere(1500, seed=6)
     points = np.r_[a, lmm.random_sphere(1500, seed=7) * 0.6 + np.array([1.62, 0, 0])]
@@ -319,9 +326,17 @@ def test_ray_votes_of_changed_rings_are_those_cast_in_full():
     turned[:40] = turned[:40, :, [0, 2, 1]]
     steps += [(turned, steps[-1][1]), steps[0]]
     votes = _RayVotes(points)
+    # First with every ring normal along x: the axes across it get no rays, so their first
+    # votes are cast on a later call.
+    along_x = np.broadcast_to([1.0, 0.0, 0.0], points.shape)
+    np.testing.assert_array_equal(votes(t1, m1, along_x), _ray_votes(points, t1, m1, along_x))
     for t, m in steps:
         np.testing.assert_array_equal(votes(t, m), _ray_votes(points, t, m))
     assert np.array_equal(_unique_triangles(t1, m1, len(points)), _unique_triangles(t1, m1, 2**21))
+    u1, u2 = (_unique_triangles(*steps[i], len(points)) for i in (0, 2))
+    by_key, by_three = (_rows_in(u1, u2, n) for n in (len(points), 2**21))
+    assert all(np.array_equal(a, b) for a, b in zip(by_key, by_three, strict=True))
+    assert 0 < by_key[0].sum() < len(u1) and 0 < by_key[1].sum() < len(u2)
     # The same order for the orientation's grouping, by one key or by three.
     by_key, by_three = (_triangle_groups(t1, m1, n)[2:] for n in (len(points), 2**21))
     assert all(np.array_equal(a, b) for a, b in zip(by_key, by_three, strict=True))

@@ -453,11 +453,13 @@ def _triangle_normals(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) ->
     return np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]) * mask[..., None]
 
 
-def _ring_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
+def _ring_normals(points: np.ndarray, tris: np.ndarray, rows=None) -> np.ndarray:
     """``(N, 3)`` sums over each ring of ``(p_j - p_i) x (p_k - p_i)`` (twice its area-weighted
-    normal) in R^3; padding ``(i, i, i)`` adds nothing. Per coordinate on contiguous rows, in
-    row blocks: 2.5 times faster than summing :func:`_triangle_normals` at 100k points."""
+    normal) in R^3, or ``(M, 3)`` those of the rings ``tris`` of the points ``rows``; padding
+    ``(i, i, i)`` adds nothing. Per coordinate on contiguous rows, in row blocks: 2.5 times
+    faster than summing :func:`_triangle_normals` at 100k points."""
     coords = np.ascontiguousarray(points.T)
+    centres = points if rows is None else points[rows]
 
     def block(t, centre):
         u = coords[:, np.ascontiguousarray(t[:, :, 1])] - centre.T[:, :, None]
@@ -471,7 +473,7 @@ def _ring_normals(points: np.ndarray, tris: np.ndarray) -> np.ndarray:
             axis=1,
         )
 
-    return np.concatenate(_in_blocks(block, len(points), tris, points))
+    return np.concatenate(_in_blocks(block, len(centres), tris, centres))
 
 
 def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -514,19 +516,19 @@ def _orient_rings(
 
     Where rings disagree, relative signs alone can settle a whole part the wrong way: rings
     that cross a gap thinner than the sampling tie the two faces together, and on cheburashka
-    a whole ear came out inward with only 78 disagreeing pairs to show for it. ``votes()``, if
-    given, returns an absolute opinion per ring (+1 keep, -1 reverse, 0 none; see
-    :func:`_ray_votes`); then the signs are also improved by majority rounds, each ring taking
-    the sign its vote and its neighbours' shared triangles favour, and kept if that disagrees
-    less, counting triangles and votes alike; with ``always_vote`` also where all rings agree
-    (rings rebuilt after a first pass that needed the votes can agree on a part turned inside
-    out). Returns ``(flip, conflict, labels, voted)``:
-    rings to reverse, rings that still disagree with a neighbour (non-orientable surface or
-    inconsistent rings), the connected component of each point, and the rings whose side the
-    votes decided against the propagated signs.
+    a whole ear came out inward with only 78 disagreeing pairs to show for it. ``votes(t)``,
+    if given, returns from the ring triangles listed once ``t`` (:func:`_unique_triangles`)
+    an absolute opinion per ring (+1 keep, -1 reverse, 0 none; see :func:`_ray_votes`); then
+    the signs are also improved by majority rounds, each ring taking the sign its vote and its
+    neighbours' shared triangles favour, and kept if that disagrees less, counting triangles
+    and votes alike; with ``always_vote`` also where all rings agree (rings rebuilt after a
+    first pass that needed the votes can agree on a part turned inside out). Returns
+    ``(flip, conflict, labels, voted)``: rings to reverse, rings that still disagree with a
+    neighbour (non-orientable surface or inconsistent rings), the connected component of each
+    point, and the rings whose side the votes decided against the propagated signs.
     """
     n_pts = points.shape[0]
-    (t0, t1, t2), _, order, first = _triangle_groups(tris, mask, n_pts)
+    (t0, t1, t2), sets, order, first = _triangle_groups(tris, mask, n_pts)
     inversions = (t0 > t1).astype(int) + (t0 > t2) + (t1 > t2)
     parity = 1 - 2 * (inversions % 2)  # +1 when (i, j, k) is a rotation of the sorted triple
     owner, parity = t0[order], parity[order]
@@ -583,7 +585,7 @@ def _orient_rings(
         sign, bad = np.ones(n_pts), rel < 0
     voted = np.zeros(n_pts, bool)
     if votes is not None and (bad.any() or always_vote):
-        vote = votes()
+        vote = votes(np.stack(sets, axis=1)[order[first]])
 
         def cost(s):  # shared triangles and votes that disagree with the signs s
             return np.count_nonzero(s[a] * s[b] * rel < 0) + np.count_nonzero(vote * s < 0)
@@ -647,12 +649,14 @@ class _RayVotes:
         # they were first cast against); the cloud in each frame of _RAY_FRAMES.
         self.last = self.turned = None
 
-    def __call__(self, tris, mask, normal=None) -> np.ndarray:
+    def __call__(self, tris, mask, normal=None, t=None) -> np.ndarray:
+        """The votes for the rings ``tris`` (``mask``), their normals ``normal`` and their
+        triangles listed once ``t``: computed when not given."""
         points, n_pts = self.points, len(self.points)
         if normal is None:
             normal = _ring_normals(points, tris)
         length = np.linalg.norm(normal, axis=1, keepdims=True)
-        t = _unique_triangles(tris, mask, n_pts)
+        t = _unique_triangles(tris, mask, n_pts) if t is None else t
         listed = np.where(mask[..., None], tris, -1)  # the triangles of each ring, -1 padded
         if self.last is None:
             self.edge = float(np.median(np.linalg.norm(points[t[:, 1]] - points[t[:, 0]], axis=1)))
@@ -1793,8 +1797,10 @@ def build_rings(
 
     ray_votes = _RayVotes(pts)
 
-    def assemble(always_vote=False, pattern_now=True):
-        # A copy: the passes below replace rows of ring[0] while the pattern may be read.
+    def assemble(rebuilt=None, normal=None, always_vote=False, pattern_now=True):
+        # ``rebuilt``: the rows replaced since the last assembly, whose ring normals were
+        # ``normal``. The lists are copied: the passes below replace rows of ring[0] while the
+        # pattern may be read.
         verts = ring[0][:, : max(int(ring[1].max()), 1)].copy()
         count, is_open = ring[1], ring[2]
         # The mask depends on the counts only, so it holds after reversal.
@@ -1807,13 +1813,17 @@ def build_rings(
         # rings replaced later, and deferring four made the build 2-8% faster (same rings).
         job = functools.partial(_pattern, verts, in_tri, mask, tris)
         pattern = _pool("pattern", 1).submit(job).result if pattern_now else job
-        normal = _ring_normals(pts, tris) if dim == 3 else None
+        if rebuilt is not None:  # a ring's normal depends on its own triangles only
+            normal = normal.copy()
+            normal[rebuilt] = _ring_normals(pts, tris[rebuilt], rebuilt)
+        elif dim == 3:
+            normal = _ring_normals(pts, tris)
         flip, conflict, labels, voted = _orient_rings(
             pts,
             tris,
             mask,
             frames_oriented=normals is not None,
-            votes=(lambda: ray_votes(tris, mask, normal)) if dim == 3 else None,
+            votes=(lambda t: ray_votes(tris, mask, normal, t)) if dim == 3 else None,
             always_vote=always_vote,
         )
         if dim == 3:
@@ -1831,13 +1841,13 @@ def build_rings(
             if rebuilt.size == 0:
                 break
             retried[rebuilt] |= REPAIR_FACING
-            again = assemble(always_vote=vote, pattern_now=False)
+            again = assemble(rebuilt, normal, always_vote=vote, pattern_now=False)
             verts, tris, mask, normal, flip, conflict, voted, pattern = again
         spacing = dist[:, 1:7].mean(axis=1)  # the k-d tree's distances, in leaf order
         rebuilt = _retry_uncertain(pts, frames, ring, near, spacing, normal, flip, rebuild)
         if rebuilt.size:
             retried[rebuilt] |= REPAIR_NEIGHBOR_FRAME
-            again = assemble(always_vote=vote)
+            again = assemble(rebuilt, normal, always_vote=vote)
             verts, tris, mask, normal, flip, conflict, voted, pattern = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
     *pattern, n_components = pattern()

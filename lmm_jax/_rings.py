@@ -485,7 +485,7 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
     if points.shape[1] == 3:
         # Coordinate by coordinate on contiguous rows (3x faster than (N, T, 3, 3) corners).
         coords = np.ascontiguousarray(points.T)
-        u, v = (coords[:, tris[:, :, c]] - coords[:, :, None] for c in (1, 2))
+        u, v = (coords[:, np.ascontiguousarray(tris[:, :, c])] - coords[:, :, None] for c in (1, 2))
         b = [(u[i] * v[j] - u[j] * v[i]) * mask for i, j in ((1, 2), (2, 0), (0, 1))]
         total = np.sqrt(sum(x.sum(axis=1) ** 2 for x in b))
         return total / np.maximum(np.sqrt(sum(x * x for x in b)).sum(axis=1), 1e-300)
@@ -689,7 +689,8 @@ class _RayVotes:
                     if rays.size:
                         v = turned[t] if v is None else v
                         columns = _Columns.build(turned, t, self.edge, d, v=v)
-                        raw[rays] = np.concatenate(_in_blocks(columns.votes, rays.size, rays))
+                        cast = columns.by_column(rays)
+                        raw[cast] = np.concatenate(_in_blocks(columns.votes, cast.size, cast))
                         base = columns.lean()
                 elif changed.size:
                     # A ray through a changed triangle, or from a changed ring's point (whose
@@ -853,10 +854,11 @@ class _Columns:
 
     Each triangle of ``tris`` is in the columns its bounding box meets. The entries (column,
     triangle) are sorted by column, so that the candidates of a ray are one contiguous run of
-    entries, and each carries its triangle's :func:`_triangle_data` and corners: gathering
-    runs instead of scattered triangles made the votes a fifth faster on cheburashka. A lean
-    copy (:meth:`lean`) keeps only the triangle of each entry and computes the data of the
-    few candidates of later calls from the corners, to the same bits.
+    entries. The :func:`_triangle_data` of the triangles is kept by triangle, not copied by
+    entry: with the rays taken column by column (:meth:`by_column`), the first votes on the
+    touching spheres of :class:`_RayVotes` took 6-16% less time and those on cheburashka
+    12-15% more (0.01 s), with less memory and no copy to keep in step. A lean copy (:meth:`lean`) drops it and computes the data of the few candidates of later
+    calls from their corners, to the same bits.
     """
 
     points: np.ndarray  # the cloud in the frame of the axis
@@ -866,8 +868,7 @@ class _Columns:
     tris: np.ndarray  # (E, 3) the triangles binned
     key: np.ndarray  # the sorted column of each entry
     tri: np.ndarray  # the triangle of each entry, a row of ``tris``
-    data: np.ndarray | None  # (10, C) the triangle's data by entry (None: lean)
-    corners: np.ndarray | None  # (3, C) the triangle's points by entry (None: lean)
+    data: np.ndarray | None  # (10, E) the triangles' data (None: lean)
 
     @classmethod
     def build(cls, points, tris, edge: float, d: int, cell=None, v=None) -> _Columns:
@@ -876,25 +877,21 @@ class _Columns:
         edge ``edge``, or coarser if long triangles would each meet many."""
         v = points[tris] if v is None else v
         grid = _Grid(points, d, edge if cell is None else cell)
-        flat = _triangle_data(v, d)
-        crossable = np.flatnonzero(flat[6] != 0)  # a ray along the axis cannot cross edge-on
+        data = _triangle_data(v, d)
+        crossable = np.flatnonzero(data[6] != 0)  # a ray along the axis cannot cross edge-on
         box = [x[crossable] for x in _boxes(v, grid.plane)]
         while cell is None and grid.ranges(box)[3].sum() > 16 * len(tris):
             grid = _Grid(points, d, 2 * grid.cell)
         entry, key = grid.entries(box)
+        if grid.span[0] * grid.span[1] < 2**31:
+            key = key.astype(np.int32)  # sorts in 60% of the time
         srt = np.argsort(key)  # the order within a column does not matter
-        tri = crossable[entry[srt]]
-        data, corners = flat.take(tri, axis=1), tris.T.take(tri, axis=1)
-        return cls(points, d, grid, edge, tris, key[srt], tri, data, corners)
+        return cls(points, d, grid, edge, tris, key[srt], crossable[entry[srt]], data)
 
     def lean(self) -> _Columns:
-        """A copy without the data and corners by entry, its integers in 32 bits where they fit."""
-        key, tri = self.key, self.tri
-        if self.grid.span[0] * self.grid.span[1] < 2**31:
-            key = key.astype(np.int32)
-        if len(self.tris) < 2**31:
-            tri = tri.astype(np.int32)
-        return dataclasses.replace(self, key=key, tri=tri, data=None, corners=None)
+        """A copy without the triangles' data, in 32-bit triangle numbers where they fit."""
+        tri = self.tri.astype(np.int32) if len(self.tris) < 2**31 else self.tri
+        return dataclasses.replace(self, tri=tri, data=None)
 
     def hits(self, rows: np.ndarray, alive: np.ndarray | None = None):
         """The hits of the rays from ``rows`` on triangles other than their points' own (with
@@ -902,31 +899,35 @@ class _Columns:
         and the height of the hit above the ray's point."""
         a, b = self.grid.plane
         q = self.points[rows]
-        qkey = self.grid.key(q)
+        qkey = self.grid.key(q).astype(self.key.dtype)  # searching in another type is slower
         start = np.searchsorted(self.key, qkey)
         n_cand = np.searchsorted(self.key, qkey, side="right") - start
         ray, k = _runs(n_cand)
-        ent = start[ray] + k
+        tri = self.tri.take(start[ray] + k)  # the candidates
         fu, fv = np.repeat(q[:, a], n_cand), np.repeat(q[:, b], n_cand)
         if alive is not None:
-            keep = np.flatnonzero(alive.take(self.tri.take(ent)))
-            ray, ent, fu, fv = ray.take(keep), ent.take(keep), fu.take(keep), fv.take(keep)
-        data, corners = self.data, self.corners
-        if data is None:  # lean: the candidates' data from their triangles' corners
-            corners = self.tris.take(self.tri.take(ent), axis=0).T
-            data, ent = _triangle_data(self.points[corners.T], self.d), np.arange(ent.size)
-        ou, ov, e1u, e1v, e2u, e2v, inv_det = data[:7].take(ent, axis=1)
+            keep = np.flatnonzero(alive.take(tri))
+            ray, tri, fu, fv = ray.take(keep), tri.take(keep), fu.take(keep), fv.take(keep)
+        data, at = self.data, tri
+        if data is None:  # lean: the candidates' data from their corners
+            data, at = _triangle_data(self.points[self.tris[tri]], self.d), np.arange(tri.size)
+        ou, ov, e1u, e1v, e2u, e2v, inv_det = data[:7].take(at, axis=1)
         # Barycentric coordinates of the ray's foot in the triangle's projection.
         fu, fv = fu - ou, fv - ov
         s = (fu * e2v - fv * e2u) * inv_det
         r = (e1u * fv - e1v * fu) * inv_det
         hit = np.flatnonzero((s >= 0) & (r >= 0) & (s + r <= 1))
         own = rows.take(ray.take(hit))
-        hit = hit[(corners.take(ent.take(hit), axis=1) != own).all(axis=0)]
-        ray, ent, s, r = ray.take(hit), ent.take(hit), s.take(hit), r.take(hit)
-        z0, z1, z2 = data[7:].take(ent, axis=1)
+        hit = hit[(self.tris.take(tri.take(hit), axis=0).T != own).all(axis=0)]
+        ray, at, s, r = ray.take(hit), at.take(hit), s.take(hit), r.take(hit)
+        z0, z1, z2 = data[7:].take(at, axis=1)
         height = z0 + s * z1 + r * z2
         return ray, height - self.points[rows, self.d].take(ray)
+
+    def by_column(self, rows: np.ndarray) -> np.ndarray:
+        """``rows`` in the order of their columns: the rays of one column then read the same
+        entries, and the searches for their columns go forward."""
+        return rows[np.argsort(self.grid.key(self.points[rows]), kind="stable")]
 
     def crossed(self, rows: np.ndarray) -> np.ndarray:
         """Whether the rays from ``rows`` pass through one of the triangles."""

@@ -857,8 +857,9 @@ class _Columns:
     entries. The :func:`_triangle_data` of the triangles is kept by triangle, not copied by
     entry: with the rays taken column by column (:meth:`by_column`), the first votes on the
     touching spheres of :class:`_RayVotes` took 6-16% less time and those on cheburashka
-    12-15% more (0.01 s), with less memory and no copy to keep in step. A lean copy (:meth:`lean`) drops it and computes the data of the few candidates of later
-    calls from their corners, to the same bits.
+    12-15% more (0.01 s), with less memory and no copy to keep in step. A lean copy
+    (:meth:`lean`) drops it and computes the data of the few candidates of later calls from
+    their corners, to the same bits.
     """
 
     points: np.ndarray  # the cloud in the frame of the axis

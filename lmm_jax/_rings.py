@@ -138,6 +138,7 @@ _FACING_ROUNDS = 4
 # counting a third of the hits, 3000 points each).
 _SAME_HEIGHT = 0.05
 _VOTE_ROUNDS = 50  # cap of the majority rounds that reconcile ray votes with shared triangles
+_ONE_KEY = 2**21  # below this many points one integer key orders triples (n**3 < 2**63)
 
 
 def _rotation(axis, degrees):
@@ -674,7 +675,7 @@ class _RayVotes:
             touched = np.concatenate([new[changed], old[changed]]).reshape(-1, 3)
             # As sorted triples, like ``t``: their columns then hold the same data.
             touched = np.sort(touched[touched[:, 0] >= 0], axis=1)
-        since = {}  # per set of triangles first cast against: those still in t, those added
+        since = {}  # per set of triangles first cast against: which are still in t, the added
         votes = np.zeros(n_pts, np.int64)
         new_state = []
         for f, turned in enumerate(self.turned):
@@ -700,9 +701,10 @@ class _RayVotes:
                     cast = rays[changes.crossed(rays) | _isin_sorted(rays, changed)]
                     if cast.size:
                         if id(base.tris) not in since:
-                            since[id(base.tris)] = _rows_in(base.tris, t, n_pts)
+                            alive, added = _rows_in(base.tris, t, n_pts)
+                            since[id(base.tris)] = alive, t[added]
                         alive, added = since[id(base.tris)]
-                        extra = _Columns.build(turned, t[added], self.edge, d, cell)
+                        extra = _Columns.build(turned, added, self.edge, d, cell)
 
                         def cast_rays(rows, base=base, alive=alive, extra=extra):
                             hits = zip(base.hits(rows, alive), extra.hits(rows), strict=True)
@@ -727,8 +729,8 @@ def _triangle_groups(tris, mask, n_pts: int):
     t0, t1, t2 = (tris[:, :, c][mask].astype(np.int64, copy=False) for c in range(3))
     small, large = np.minimum(np.minimum(t0, t1), t2), np.maximum(np.maximum(t0, t1), t2)
     mid = t0 + t1 + t2 - small - large
-    if n_pts < 2**21:
-        key = (small * n_pts + mid) * n_pts + large
+    if n_pts < _ONE_KEY:
+        key = _triple_key(small, mid, large, n_pts)
         order = np.argsort(key, kind="stable")
         sorted_sets = key[order][None]
     else:
@@ -737,6 +739,12 @@ def _triangle_groups(tris, mask, n_pts: int):
     first = np.ones(order.size, bool)
     first[1:] = (sorted_sets[:, 1:] != sorted_sets[:, :-1]).any(axis=0)
     return (t0, t1, t2), (small, mid, large), order, first
+
+
+def _triple_key(small, mid, large, n_pts: int) -> np.ndarray:
+    """One integer per sorted triple of indices below ``n_pts < _ONE_KEY``, in the triples'
+    lexicographic order."""
+    return (small * n_pts + mid) * n_pts + large
 
 
 def _unique_triangles(tris, mask, n_pts: int) -> np.ndarray:
@@ -759,8 +767,8 @@ def _rows_in(a: np.ndarray, b: np.ndarray, n_pts: int) -> tuple[np.ndarray, np.n
     """For two sets of triangles, sorted triples in lexicographic order ``(M, 3)`` and
     ``(L, 3)`` of ``n_pts`` points: which of ``a`` are in ``b``, and which of ``b`` are not
     in ``a``."""
-    if n_pts < 2**21:  # one integer key per triple, as in :func:`_triangle_groups`
-        ka, kb = ((t[:, 0] * n_pts + t[:, 1]) * n_pts + t[:, 2] for t in (a, b))
+    if n_pts < _ONE_KEY:
+        ka, kb = (_triple_key(*t.T, n_pts) for t in (a, b))
         return _isin_sorted(ka, kb), ~_isin_sorted(kb, ka)
     both = np.concatenate([a, b])
     order = np.lexsort(both.T[::-1])  # stable: of two equal triples, the one of ``a`` first

@@ -1130,19 +1130,23 @@ def _local_rings(points, frames, centres, nbr, priority):
     return verts.T, count, is_open, tie, on_normal.any(axis=0), reach
 
 
-def _can_change(points, frames, centres, verts, count, cand, old):
-    """Which candidates ``cand`` ``(M, Q)`` can change the closed rings ``verts`` ``(M, R)``
-    (``count`` vertices, counter-clockwise) of ``centres``, and which of the earlier
-    candidates ``old`` ``(M, O)`` must then be offered again; -1 marks no candidate.
+def _can_change(points, frames, centres, verts, count, is_open, cand, old):
+    """Which candidates ``cand`` ``(M, Q)`` can change the rings ``verts`` ``(M, R)`` (``count``
+    vertices, at least 3, counter-clockwise with an open ring's gap last) of ``centres``, and
+    which of the earlier candidates ``old`` ``(M, O)`` must then be offered again; -1 marks no
+    candidate.
 
     Adding points to a hull only removes vertices from it, and a point whose image lies
-    inside the hull of the ring's images stays out of every larger hull, so only images
-    beyond the ring edge of their angular sector can change the ring. Those within the tie
-    tolerance of that edge, on the ray of one of its ends, or onto the normal are kept too.
-    The ray rule of the ring kernel compares any two candidates, so every other candidate
-    within ``_RAY_TOL`` of the direction of one that can change the ring is offered as well:
-    the kernel then decides as it would have with all candidates at once.
+    inside the hull of the ring's images and the origin stays out of every larger hull, so only
+    images beyond the ring edge of their angular sector can change the ring. Those within the
+    tie tolerance of that edge, on the ray of one of its ends, or onto the normal are kept too,
+    and all those in the gap of an open ring (within ``2 * _GAP_TOL`` of pi or wider), where
+    the hull runs through the origin: there the earlier candidates are kept as well. The ray
+    rule of the ring kernel compares any two candidates, so every other candidate within
+    ``_RAY_TOL`` of the direction of one that can change the ring is offered as well: the
+    kernel then decides as it would have with all candidates at once.
     """
+    base = np.arange(len(centres))[:, None] * verts.shape[1]
 
     def images(idx, sel=slice(None)):  # images, unit directions, whether onto the normal
         y0, y1, d2, on_normal = _tangent_coords(
@@ -1152,25 +1156,37 @@ def _can_change(points, frames, centres, verts, count, cand, old):
         inv, unit = 1.0 / np.where(idx >= 0, d2, 1.0), 1.0 / np.where(r > 0, r, 1.0)
         return y0 * inv, y1 * inv, y0 * unit, y1 * unit, on_normal
 
+    def sectors(cos, sin, sel=slice(None)):
+        # Per candidate of the rows ``sel``: the flat indices of its sector's two vertices,
+        # whether it lies on the ray of one of them and whether the sector is an open gap.
+        turn = _ccw(np.arctan2(sin, cos) - ta[sel, :1])
+        first = (turn_a[sel, :, None] <= turn[:, None, :]).sum(axis=1) - 1
+        second = np.where(first + 1 < count[sel, None], first + 1, 0)
+        first, second = base[sel] + first, base[sel] + second  # flat indices into (M, R)
+        start = turn_a.take(first)
+        end = np.where(second == base[sel], 2 * np.pi, turn_a.take(second))
+        on_ray = (turn - start <= _RAY_TOL) | (end - turn <= _RAY_TOL)
+        gap = is_open[sel, None] & (end - start >= np.pi - 2 * _GAP_TOL)
+        return first, second, on_ray, gap
+
     ax, ay, ca, sa, _ = images(verts)
     qx, qy, cq, sq, on_normal = images(cand)
-    ta, tq = np.arctan2(sa, ca), np.arctan2(sq, cq)
+    ta = np.arctan2(sa, ca)
     # Angles from the ring's first vertex; the sector of q starts at the last vertex before it.
     turn_a = _ccw(ta - ta[:, :1])
     turn_a[np.arange(verts.shape[1]) >= count[:, None]] = np.inf
-    turn_q = _ccw(tq - ta[:, :1])
-    first = (turn_a[:, :, None] <= turn_q[:, None, :]).sum(axis=1) - 1  # (M, Q)
-    second = np.where(first + 1 < count[:, None], first + 1, 0)
-    base = np.arange(len(centres))[:, None] * verts.shape[1]
-    first, second = base + first, base + second  # flat indices into (M, R)
+    first, second, on_ray, gap = sectors(cq, sq)
     xa, ya, xb, yb = ax.take(first), ay.take(first), ax.take(second), ay.take(second)
     ex, ey, ux, uy = xb - xa, yb - ya, qx - xa, qy - ya
     turn = ex * uy - ey * ux
     clear = (turn > 0) & (turn * turn > _TIE_TOL**2 * (ex * ex + ey * ey) * (ux * ux + uy * uy))
-    end = np.where(second == base, 2 * np.pi, turn_a.take(second))
-    on_ray = (turn_q - turn_a.take(first) <= _RAY_TOL) | (end - turn_q <= _RAY_TOL)
-    can = (cand >= 0) & (~clear | on_ray | on_normal)
+    can = (cand >= 0) & (~clear | on_ray | on_normal | gap)
     keep_new, keep_old = can.copy(), np.zeros(old.shape, bool)
+    gaps = np.flatnonzero(is_open)
+    if gaps.size:  # the earlier candidates in an open ring's gap or on the ray of its vertices
+        _, _, co, so, _ = images(old[gaps], gaps)
+        _, _, on_ray_old, gap_old = sectors(co, so, gaps)
+        keep_old[gaps] = (old[gaps] >= 0) & (on_ray_old | gap_old)
     row, col = np.nonzero(can)  # about 1.4 of 12 candidates per row on random points
     if row.size:  # within _RAY_TOL of the direction of a candidate that can change the ring
         first_of = np.flatnonzero(np.r_[True, row[1:] != row[:-1]])
@@ -1183,7 +1199,7 @@ def _can_change(points, frames, centres, verts, count, cand, old):
         keep_new[some] |= (cand[some] >= 0) & close(cq[row], sq[row])
         _, _, co, so, _ = images(old[some], some)
         pair = np.repeat(np.arange(some.size), np.diff(np.r_[first_of, row.size]))
-        keep_old[some] = (old[some] >= 0) & close(co[pair], so[pair])
+        keep_old[some] |= (old[some] >= 0) & close(co[pair], so[pair])
     return keep_new, keep_old
 
 
@@ -1313,21 +1329,25 @@ def _adaptive_rings(
 
         new = _compact(drop_facing(todo[rows], np.where(near, cand, -1)))
         # Earlier candidates are offered again along the directions of those that can change
-        # a closed ring, and all of them to an open ring (few; its hull has the centre on it).
+        # the ring (and, to an open ring, in its gap), and all of them to a ring of fewer than
+        # three vertices. Open rings, which go through every round up to k_max, were once
+        # offered all: the ring kernel then took 0.23 s of a build of cheburashka, against
+        # 0.09 s, and a random hemisphere of 8k points built in 1.4 times the time.
         again = _compact(drop_facing(todo[rows], np.where(d_cand < bound[rows, None], cand, -1)))
-        closed = np.flatnonzero(~is_open[rows])
-        if closed.size:
+        tested = np.flatnonzero(count[rows] >= 3)
+        if tested.size:
             keep = _in_blocks(
-                lambda c, v, n, k, o: _can_change(pts, frames, c, v, n, k, o),
-                closed.size,
-                todo[rows[closed]],
-                ring_now[closed],
-                count[rows[closed]],
-                new[closed],
-                again[closed],
+                lambda c, v, n, o, k, a: _can_change(pts, frames, c, v, n, o, k, a),
+                tested.size,
+                todo[rows[tested]],
+                ring_now[tested],
+                count[rows[tested]],
+                is_open[rows[tested]],
+                new[tested],
+                again[tested],
             )
-            new[closed] = np.where(np.concatenate([k[0] for k in keep]), new[closed], -1)
-            again[closed] = np.where(np.concatenate([k[1] for k in keep]), again[closed], -1)
+            new[tested] = np.where(np.concatenate([k[0] for k in keep]), new[tested], -1)
+            again[tested] = np.where(np.concatenate([k[1] for k in keep]), again[tested], -1)
         some = np.flatnonzero((again >= 0).any(axis=1))  # those not in the ring now
         in_ring = (again[some, :, None] == ring_now[some, None, :]).any(axis=2)
         again[some] = np.where(in_ring, -1, again[some])

@@ -316,9 +316,8 @@ def _in_blocks(fn, n_rows: int, *arrays, widths=None) -> list:
     whole block. Fewer rows stay in one block: the kernel's cost is then its steps over the
     width, which cuts would repeat (cheburashka's build 10% faster, same rings).
     """
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
     many = 4 * n_rows >= _BLOCK
-    workers = max(cores or 1, 1) if many else 1
+    workers = _cores() if many else 1
     n_blocks = max(math.ceil(math.ceil(n_rows / _BLOCK) / workers) * workers, 1)
     cuts = np.arange(0, n_rows, math.ceil(n_rows / n_blocks))
     if widths is not None and many:
@@ -329,6 +328,12 @@ def _in_blocks(fn, n_rows: int, *arrays, widths=None) -> list:
     if len(blocks) <= 1:
         return [fn(*arrays)]
     return list(_pool("blocks", workers).map(lambda b: fn(*(a[b] for a in arrays)), blocks))
+
+
+def _cores() -> int:
+    """The cores this process may run on."""
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else os.cpu_count()
+    return max(cores or 1, 1)
 
 
 _POOLS: dict = {}
@@ -675,44 +680,58 @@ class _RayVotes:
             touched = np.concatenate([new[changed], old[changed]]).reshape(-1, 3)
             # As sorted triples, like ``t``: their columns then hold the same data.
             touched = np.sort(touched[touched[:, 0] >= 0], axis=1)
-        since = {}  # per set of triangles first cast against: which are still in t, the added
-        votes = np.zeros(n_pts, np.int64)
-        new_state = []
-        for f, turned in enumerate(self.turned):
-            turned_normal = normal @ _RAY_FRAMES[f].T
-            steep = (np.abs(turned_normal) >= 0.5 * length) & (length > 0)
-            v = None  # the corners of ``t`` in this frame, once needed
-            for d in range(3):
-                rays = np.flatnonzero(steep[:, d])
-                raw, base = state[3 * f + d]
-                if base is None:  # no votes yet along this axis: all rays, all triangles
-                    raw = np.zeros(n_pts, np.int64)
-                    if rays.size:
-                        v = turned[t] if v is None else v
-                        columns = _Columns.build(turned, t, self.edge, d, v=v)
-                        cast = columns.by_column(rays)
-                        raw[cast] = np.concatenate(_in_blocks(columns.votes, cast.size, cast))
-                        base = columns.lean()
-                elif changed.size:
-                    # A ray through a changed triangle, or from a changed ring's point (whose
-                    # normal, and so which of its rays are steep, may have changed).
-                    cell = base.grid.cell
-                    changes = _Columns.build(turned, touched, self.edge, d, cell)
-                    cast = rays[changes.crossed(rays) | _isin_sorted(rays, changed)]
-                    if cast.size:
-                        if id(base.tris) not in since:
-                            alive, added = _rows_in(base.tris, t, n_pts)
-                            since[id(base.tris)] = alive, t[added]
-                        alive, added = since[id(base.tris)]
-                        extra = _Columns.build(turned, added, self.edge, d, cell)
+        n_frames = len(_RAY_FRAMES)
+        turned_normal = [normal @ frame.T for frame in _RAY_FRAMES]
+        steep = [(np.abs(tn) >= 0.5 * length) & (length > 0) for tn in turned_normal]
+        # The corners of ``t`` in the frames with an axis that casts its first votes, and per
+        # set of triangles first cast against, which are still in ``t`` and those added.
+        first = [base is None for _, base in state]
+        corners = {f: self.turned[f][t] for f in range(n_frames) if any(first[3 * f : 3 * f + 3])}
+        since = {}
+        if self.last is not None and changed.size:
+            for _, base in state:
+                if base is not None and id(base.tris) not in since:
+                    alive, added = _rows_in(base.tris, t, n_pts)
+                    since[id(base.tris)] = alive, t[added]
 
-                        def cast_rays(rows, base=base, alive=alive, extra=extra):
-                            hits = zip(base.hits(rows, alive), extra.hits(rows), strict=True)
-                            return _parity(rows.size, *map(np.concatenate, hits), self.edge)
+        def axis(i):  # the raw votes along axis i (frame i // 3, axis i % 3) and its columns
+            f, d = divmod(i, 3)
+            turned, rays = self.turned[f], np.flatnonzero(steep[f][:, d])
+            raw, base = state[i]
+            if base is None:  # no votes yet along this axis: all rays, all triangles
+                raw = np.zeros(n_pts, np.int64)
+                if rays.size:
+                    columns = _Columns.build(turned, t, self.edge, d, v=corners[f])
+                    cast = columns.by_column(rays)
+                    raw[cast] = np.concatenate(_in_blocks(columns.votes, cast.size, cast))
+                    base = columns.lean()
+            elif changed.size:
+                # A ray through a changed triangle, or from a changed ring's point (whose
+                # normal, and so which of its rays are steep, may have changed).
+                cell = base.grid.cell
+                changes = _Columns.build(turned, touched, self.edge, d, cell)
+                cast = rays[changes.crossed(rays) | _isin_sorted(rays, changed)]
+                if cast.size:
+                    alive, added = since[id(base.tris)]
+                    extra = _Columns.build(turned, added, self.edge, d, cell)
 
-                        raw[cast] = np.concatenate(_in_blocks(cast_rays, cast.size, cast))
-                new_state.append((raw, base))
-                votes[rays] += np.where(turned_normal[rays, d] > 0, raw[rays], -raw[rays])
+                    def cast_rays(rows):
+                        hits = zip(base.hits(rows, alive), extra.hits(rows), strict=True)
+                        return _parity(rows.size, *map(np.concatenate, hits), self.edge)
+
+                    raw[cast] = np.concatenate(_in_blocks(cast_rays, cast.size, cast))
+            return raw, base, rays
+
+        # The axes are independent, so they run in threads: a first call on cheburashka took
+        # 0.09 s against 0.14 s one axis after another, and 0.38 s against 0.54 s on two
+        # random spheres of 20k points 0.02 apart (the later calls 10-13% less; the build of
+        # cheburashka 4.5% less, with 13% more CPU time).
+        new_state, votes = [], np.zeros(n_pts, np.int64)
+        axes = _pool("axes", _cores()).map(axis, range(3 * n_frames))
+        for i, (raw, base, rays) in enumerate(axes):
+            new_state.append((raw, base))
+            sign = turned_normal[i // 3][rays, i % 3] > 0
+            votes[rays] += np.where(sign, raw[rays], -raw[rays])
         self.last = listed, new_state
         return np.sign(votes)
 

@@ -30,10 +30,10 @@ can change it: those are at least ``r_out`` away, so their images lie within ``1
 origin, and they cannot cut the hull if every hull edge is farther from the origin than that (in
 the plane: every circumdisk of a ring triangle lies inside the disk of radius ``r_out``). With
 ``k=None`` every point starts at 12 neighbours and only the points whose rings are open or not
-yet certain are redone with twice as many, up to ``k_max``; a closed ring is recomputed only if
-a new neighbour can change it (its image lies beyond the ring), with the earlier candidates along
-that neighbour's direction, so the result is the ring of all ``k_max`` neighbours at once. Points
-that stay open are the boundary.
+yet certain are redone with twice as many, up to ``k_max``; a ring is recomputed only if a new
+neighbour can change it (its image lies beyond the ring, or in the gap of an open ring), with the
+earlier candidates along that neighbour's direction, so the result is the ring of all ``k_max``
+neighbours at once. Points that stay open are the boundary.
 
 Narrow gaps (R^3). Where two faces of the surface come closer than the sampling (touching
 feet, an arm against the body), first rings join them. After the rings are oriented, the two

@@ -1341,18 +1341,22 @@ def _adaptive_rings(
         # New candidates by distance, not by rank: another query may rank points at equal
         # distances (symmetric meshes, grids) differently, which would skip or repeat them.
         cand, d_cand = i2[:, 1 : kk + 1], d2[:, 1 : kk + 1]
-        near = (d_cand >= bound[rows, None]) & (d_cand < reach[rows, None])
+        earlier = d_cand < bound[rows, None]  # a prefix of each row: the query sorts by distance
+        near = ~earlier & (d_cand < reach[rows, None])
         tie_row, tie_col = np.nonzero(d_cand == bound[rows, None])  # may be in the ring
         member = (cand[tie_row, tie_col, None] == ring_now[tie_row]).any(axis=1)
         near[tie_row[member], tie_col[member]] = False
-
-        new = _compact(drop_facing(todo[rows], np.where(near, cand, -1)))
+        # The new and the earlier candidates, -1 elsewhere, in the columns that can hold them:
+        # their order does not matter until the ring kernel's candidates, sorted below.
+        n_earlier = earlier.sum(axis=1)
+        lo, hi = int(n_earlier.min()), max(int(n_earlier.max()), 1)
+        new = drop_facing(todo[rows], np.where(near[:, lo:], cand[:, lo:], -1))
         # Earlier candidates are offered again along the directions of those that can change
         # the ring (and, to an open ring, in its gap), and all of them to a ring of fewer than
         # three vertices. Open rings, which go through every round up to k_max, were once
         # offered all: the ring kernel then took 0.23 s of a build of cheburashka, against
         # 0.09 s, and a random hemisphere of 8k points built in 1.4 times the time.
-        again = _compact(drop_facing(todo[rows], np.where(d_cand < bound[rows, None], cand, -1)))
+        again = drop_facing(todo[rows], np.where(earlier[:, :hi], cand[:, :hi], -1))
         tested = np.flatnonzero(count[rows] >= 3)
         if tested.size:
             keep = _in_blocks(

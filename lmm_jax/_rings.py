@@ -685,8 +685,8 @@ class _RayVotes:
         steep = [(np.abs(tn) >= 0.5 * length) & (length > 0) for tn in turned_normal]
         # The corners of ``t`` in the frames with an axis that casts its first votes, and per
         # set of triangles first cast against, which are still in ``t`` and those added.
-        first = [base is None for _, base in state]
-        corners = {f: self.turned[f][t] for f in range(n_frames) if any(first[3 * f : 3 * f + 3])}
+        unvoted = [base is None for _, base in state]
+        corners = {f: self.turned[f][t] for f in range(n_frames) if any(unvoted[3 * f : 3 * f + 3])}
         since = {}
         if self.last is not None and changed.size:
             for _, base in state:

@@ -380,7 +380,9 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     def eigen(rows):
         # Slot-major (n, kp+1, M), the point itself included: the sums over the neighbours
         # then run over contiguous rows (the centring took half the time across them).
-        nb = coords[:, np.ascontiguousarray(rows.T)]
+        # np.take along the axis: ``coords[:, idx]`` takes NumPy's general indexing path, 5x
+        # slower here (the ring normals took twice the time, 0.06 s at 100k points).
+        nb = np.take(coords, np.ascontiguousarray(rows.T), axis=1)
         centred = nb - nb.mean(axis=1, keepdims=True)
         if dim == 3:  # the six entries
             pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
@@ -468,8 +470,8 @@ def _ring_normals(points: np.ndarray, tris: np.ndarray, rows=None) -> np.ndarray
     centres = points if rows is None else points[rows]
 
     def block(t, centre):
-        u = coords[:, np.ascontiguousarray(t[:, :, 1])] - centre.T[:, :, None]
-        v = coords[:, np.ascontiguousarray(t[:, :, 2])] - centre.T[:, :, None]
+        u, v = (np.take(coords, np.ascontiguousarray(t[:, :, c]), axis=1) for c in (1, 2))
+        u, v = u - centre.T[:, :, None], v - centre.T[:, :, None]
         pairs = ((1, 2), (2, 0), (0, 1))
         return np.stack(
             [
@@ -491,7 +493,10 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
     if points.shape[1] == 3:
         # Coordinate by coordinate on contiguous rows (3x faster than (N, T, 3, 3) corners).
         coords = np.ascontiguousarray(points.T)
-        u, v = (coords[:, np.ascontiguousarray(tris[:, :, c])] - coords[:, :, None] for c in (1, 2))
+        u, v = (
+            np.take(coords, np.ascontiguousarray(tris[:, :, c]), axis=1) - coords[:, :, None]
+            for c in (1, 2)
+        )
         b = [(u[i] * v[j] - u[j] * v[i]) * mask for i, j in ((1, 2), (2, 0), (0, 1))]
         total = np.sqrt(sum(x.sum(axis=1) ** 2 for x in b))
         return total / np.maximum(np.sqrt(sum(x * x for x in b)).sum(axis=1), 1e-300)
@@ -754,7 +759,7 @@ def _triangle_groups(tris, mask, n_pts: int):
         sorted_sets = key[order][None]
     else:
         order = np.lexsort((large, mid, small))
-        sorted_sets = np.stack([small, mid, large])[:, order]
+        sorted_sets = np.take(np.stack([small, mid, large]), order, axis=1)
     first = np.ones(order.size, bool)
     first[1:] = (sorted_sets[:, 1:] != sorted_sets[:, :-1]).any(axis=0)
     return (t0, t1, t2), (small, mid, large), order, first

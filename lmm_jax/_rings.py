@@ -603,7 +603,7 @@ def _orient_rings(
         sign, bad = np.ones(n_pts), rel < 0
     voted = np.zeros(n_pts, bool)
     if votes is not None and (bad.any() or always_vote):
-        vote = votes(np.stack(sets, axis=1)[order[first]])
+        vote = votes(_rows(np.stack(sets, axis=1), order[first]))
 
         def cost(s):  # shared triangles and votes that disagree with the signs s
             return np.count_nonzero(s[a] * s[b] * rel < 0) + np.count_nonzero(vote * s < 0)
@@ -785,7 +785,7 @@ def _unique_triangles(tris, mask, n_pts: int) -> np.ndarray:
     place covered by several rings is one crossing anyway, and the orientation does not matter
     to the crossing test."""
     _, sets, order, first = _triangle_groups(tris, mask, n_pts)
-    return np.stack(sets, axis=1)[order[first]]
+    return _rows(np.stack(sets, axis=1), order[first])
 
 
 def _isin_sorted(a: np.ndarray, sorted_b: np.ndarray) -> np.ndarray:
@@ -1465,7 +1465,7 @@ def _outward(points, normal, flip, labels):
     n_comp = labels.max() + 1
     centre = np.stack([np.bincount(labels, weights=points[:, d]) for d in range(3)], 1)
     centre /= np.bincount(labels)[:, None]
-    det = np.einsum("nd,nd->n", points - centre[labels], normal)
+    det = np.einsum("nd,nd->n", points - _rows(centre, labels), normal)
     vol = np.bincount(labels, weights=np.where(flip, -det, det), minlength=n_comp)
     return vol < 0
 
@@ -1641,7 +1641,9 @@ def _retry_uncertain(pts, frames, ring: list, near, spacing, normal, flip, rebui
     """
     redo = np.flatnonzero(~ring[4])
     nb = near[redo]
-    mean = np.einsum("mkd,mk->md", _oriented_units(normal, flip)[nb], (ring[4] & ~ring[2])[nb])
+    mean = np.einsum(
+        "mkd,mk->md", _rows(_oriented_units(normal, flip), nb), (ring[4] & ~ring[2])[nb]
+    )
     redo, out = _rebuild_across(frames, redo, mean, rebuild)
     if out is None:
         return redo

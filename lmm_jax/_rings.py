@@ -1218,9 +1218,10 @@ def _can_change(points, frames, centres, verts, count, is_open, cand, old):
     keep_new, keep_old = can.copy(), np.zeros(old.shape, bool)
     gaps = np.flatnonzero(is_open)
     if gaps.size:  # the earlier candidates in an open ring's gap or on the ray of its vertices
-        _, _, co, so, _ = images(old[gaps], gaps)
+        old_gaps = _rows(old, gaps)
+        _, _, co, so, _ = images(old_gaps, gaps)
         _, _, on_ray_old, gap_old = sectors(co, so, gaps)
-        keep_old[gaps] = (old[gaps] >= 0) & (on_ray_old | gap_old)
+        keep_old[gaps] = (old_gaps >= 0) & (on_ray_old | gap_old)
     row, col = np.nonzero(can)  # about 1.4 of 12 candidates per row on random points
     if row.size:  # within _RAY_TOL of the direction of a candidate that can change the ring
         first_of = np.flatnonzero(np.r_[True, row[1:] != row[:-1]])
@@ -1230,10 +1231,11 @@ def _can_change(points, frames, centres, verts, count, is_open, cand, old):
         def close(cos, sin):  # (rows of ``some``, Q or O), by (row, candidate) pairs
             return np.logical_or.reduceat(cos * c + sin * s >= _COS_RAY, first_of, axis=0)
 
-        keep_new[some] |= (cand[some] >= 0) & close(cq[row], sq[row])
-        _, _, co, so, _ = images(old[some], some)
+        keep_new[some] |= (_rows(cand, some) >= 0) & close(_rows(cq, row), _rows(sq, row))
+        old_some = _rows(old, some)
+        _, _, co, so, _ = images(old_some, some)
         pair = np.repeat(np.arange(some.size), np.diff(np.r_[first_of, row.size]))
-        keep_old[some] |= (old[some] >= 0) & close(co[pair], so[pair])
+        keep_old[some] |= (old_some >= 0) & close(_rows(co, pair), _rows(so, pair))
     return keep_new, keep_old
 
 
@@ -1388,8 +1390,9 @@ def _adaptive_rings(
             keep_again = np.concatenate([k[1] for k in keep])
             again[tested] = np.where(keep_again, _rows(again, tested), -1)
         some = np.flatnonzero((again >= 0).any(axis=1))  # those not in the ring now
-        in_ring = (again[some, :, None] == ring_now[some, None, :]).any(axis=2)
-        again[some] = np.where(in_ring, -1, again[some])
+        again_some = _rows(again, some)
+        in_ring = (again_some[:, :, None] == _rows(ring_now, some)[:, None, :]).any(axis=2)
+        again[some] = np.where(in_ring, -1, again_some)
         # The rings to recompute, by their number of candidates: each block of the ring
         # kernel is then only as wide as its own rows need.
         changes = np.flatnonzero((new >= 0).any(axis=1) | (again >= 0).any(axis=1))

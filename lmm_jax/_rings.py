@@ -313,6 +313,13 @@ def _rows(a: np.ndarray, idx) -> np.ndarray:
     return np.take(a, idx, axis=0)
 
 
+def _coords_at(coords: np.ndarray, idx: np.ndarray) -> np.ndarray:
+    """``coords[:, idx]`` of coordinates ``(n, N)`` by point indices ``idx`` of any shape:
+    ``(n,) + idx.shape``. By ``np.take``: indexing beside a slice takes NumPy's general path,
+    5x slower (the ring normals of 100k points took 0.06 s instead of 0.03 s)."""
+    return np.take(coords, np.ascontiguousarray(idx), axis=1)
+
+
 def _in_blocks(fn, n_rows: int, *arrays, widths=None) -> list:
     """``fn`` on consecutive row blocks of ``arrays``, in threads; the list of its results.
 
@@ -387,9 +394,7 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
     def eigen(rows):
         # Slot-major (n, kp+1, M), the point itself included: the sums over the neighbours
         # then run over contiguous rows (the centring took half the time across them).
-        # np.take along the axis: ``coords[:, idx]`` takes NumPy's general indexing path, 5x
-        # slower here (the ring normals took twice the time, 0.06 s at 100k points).
-        nb = np.take(coords, np.ascontiguousarray(rows.T), axis=1)
+        nb = _coords_at(coords, rows.T)
         centred = nb - nb.mean(axis=1, keepdims=True)
         if dim == 3:  # the six entries
             pairs = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
@@ -474,11 +479,10 @@ def _ring_normals(points: np.ndarray, tris: np.ndarray, rows=None) -> np.ndarray
     ``(i, i, i)`` adds nothing. Per coordinate on contiguous rows, in row blocks: 2.5 times
     faster than summing :func:`_triangle_normals` at 100k points."""
     coords = np.ascontiguousarray(points.T)
-    centres = points if rows is None else points[rows]
+    centres = points if rows is None else _rows(points, rows)
 
     def block(t, centre):
-        u, v = (np.take(coords, np.ascontiguousarray(t[:, :, c]), axis=1) for c in (1, 2))
-        u, v = u - centre.T[:, :, None], v - centre.T[:, :, None]
+        u, v = (_coords_at(coords, t[:, :, c]) - centre.T[:, :, None] for c in (1, 2))
         pairs = ((1, 2), (2, 0), (0, 1))
         return np.stack(
             [
@@ -500,10 +504,7 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
     if points.shape[1] == 3:
         # Coordinate by coordinate on contiguous rows (3x faster than (N, T, 3, 3) corners).
         coords = np.ascontiguousarray(points.T)
-        u, v = (
-            np.take(coords, np.ascontiguousarray(tris[:, :, c]), axis=1) - coords[:, :, None]
-            for c in (1, 2)
-        )
+        u, v = (_coords_at(coords, tris[:, :, c]) - coords[:, :, None] for c in (1, 2))
         b = [(u[i] * v[j] - u[j] * v[i]) * mask for i, j in ((1, 2), (2, 0), (0, 1))]
         total = np.sqrt(sum(x.sum(axis=1) ** 2 for x in b))
         return total / np.maximum(np.sqrt(sum(x * x for x in b)).sum(axis=1), 1e-300)
@@ -805,7 +806,7 @@ def _rows_in(a: np.ndarray, b: np.ndarray, n_pts: int) -> tuple[np.ndarray, np.n
         return _isin_sorted(ka, kb), ~_isin_sorted(kb, ka)
     both = np.concatenate([a, b])
     order = np.lexsort(both.T[::-1])  # stable: of two equal triples, the one of ``a`` first
-    rows = both[order]
+    rows = _rows(both, order)
     pair = np.flatnonzero((rows[1:] == rows[:-1]).all(axis=1))
     in_b, in_a = np.zeros(len(a), bool), np.zeros(len(b), bool)
     in_b[order[pair]], in_a[order[pair + 1] - len(a)] = True, True
@@ -1376,6 +1377,7 @@ def _adaptive_rings(
         again = drop_facing(todo[rows], np.where(earlier[:, :hi], cand[:, :hi], -1))
         tested = np.flatnonzero(count[rows] >= 3)
         if tested.size:
+            new_t, again_t = _rows(new, tested), _rows(again, tested)
             keep = _in_blocks(
                 lambda c, v, n, o, k, a: _can_change(pts, frames, c, v, n, o, k, a),
                 tested.size,
@@ -1383,12 +1385,11 @@ def _adaptive_rings(
                 _rows(ring_now, tested),
                 count[rows[tested]],
                 is_open[rows[tested]],
-                _rows(new, tested),
-                _rows(again, tested),
+                new_t,
+                again_t,
             )
-            new[tested] = np.where(np.concatenate([k[0] for k in keep]), _rows(new, tested), -1)
-            keep_again = np.concatenate([k[1] for k in keep])
-            again[tested] = np.where(keep_again, _rows(again, tested), -1)
+            new[tested] = np.where(np.concatenate([k[0] for k in keep]), new_t, -1)
+            again[tested] = np.where(np.concatenate([k[1] for k in keep]), again_t, -1)
         some = np.flatnonzero((again >= 0).any(axis=1))  # those not in the ring now
         again_some = _rows(again, some)
         in_ring = (again_some[:, :, None] == _rows(ring_now, some)[:, None, :]).any(axis=2)
@@ -1704,13 +1705,13 @@ def _caller_order(order, inv, verts, count, flip, mask, pattern):
     flat_twin = twin.reshape(-1)
     out = {
         "triangles": np.empty((n_pts, n_tri, 3), np.int32),
-        "triangle_mask": np.take(mask, inv, axis=0),  # of bool rows, 4x faster than mask[inv]
+        "triangle_mask": _rows(mask, inv),
         "triangle_slots": np.empty((n_pts, n_tri, 2), np.int32),
         "neighbors": np.empty((n_pts, width), np.int32),
-        "neighbor_mask": np.take(nmask, inv, axis=0),
+        "neighbor_mask": _rows(nmask, inv),
         "twin": np.empty((n_pts, width), np.int32),
         "opposite": np.empty((n_pts, n_tri), np.int32),
-        "in_ring": np.take(in_ring, inv, axis=0),
+        "in_ring": _rows(in_ring, inv),
     }
     n_ring = verts.shape[1]
     ar, t = np.arange(n_ring), np.arange(n_tri)
@@ -1741,9 +1742,9 @@ def _caller_order(order, inv, verts, count, flip, mask, pattern):
         # the neighbour slots' padding value).
         j = np.where(m, v[:, :n_tri], leaf[:, None])
         out["opposite"][at] = tris[:, :, 1] * width + (opp - j * width)
-        nbr = np.take(neighbors, leaf, axis=0)
+        nbr = _rows(neighbors, leaf)
         out["neighbors"][at] = caller = order[nbr]
-        out["twin"][at] = caller * width + (np.take(twin, leaf, axis=0) - nbr * width)
+        out["twin"][at] = caller * width + (_rows(twin, leaf) - nbr * width)
 
     _in_blocks(block, n_pts, np.arange(n_pts))
     return out
@@ -1890,7 +1891,7 @@ def build_rings(
         pattern = _pool("pattern", 1).submit(job).result if pattern_now else job
         if rebuilt is not None:  # a ring's normal depends on its own triangles only
             normal = normal.copy()
-            normal[rebuilt] = _ring_normals(pts, tris[rebuilt], rebuilt)
+            normal[rebuilt] = _ring_normals(pts, _rows(tris, rebuilt), rebuilt)
         elif dim == 3:
             normal = _ring_normals(pts, tris)
         flip, conflict, labels, voted = _orient_rings(

@@ -62,6 +62,10 @@ TOUCH_GAPS = (0.01, 0.02, 0.04)
 TOUCH_SPEED_N, TOUCH_SPEED_GAP = 20_000, 0.02  # points per sphere and gap of 3c's speed row
 DIAG_SIZES = (16000, 32000)
 SPEED_SIZES = (100_000, 1_000_000)
+# Fresh-process pairs (ours, then robust_laplacian) at the first size. This shared machine's
+# speed drifts: robust_laplacian alone took 5.2-12.4 s at 100k over ten runs, so one pair's
+# ratio moves with it; the tables show the pair with the median first-call ratio.
+SPEED_PAIRS = 3
 SHAPES = ("spot", "cheburashka")
 SHAPE_REPEATS = 3  # timed calls per library and shape of section 4
 
@@ -838,9 +842,17 @@ def section_speed(quick: bool) -> dict:
             f = os.path.join(tmp, f"sphere_{n}.npy")
             np.save(f, lmm.random_sphere(n, seed=RANDOM_SEED))
             timeout = 120 + n * 6e-4
-            mine = run_worker("ours", f, repeat=2, timeout=timeout)
-            theirs = run_worker("rl", f, repeat=2, timeout=timeout)
-            raw.append({"n": n, "ours": mine, "rl": theirs})
+            pairs = [
+                {lib: run_worker(lib, f, repeat=2, timeout=timeout) for lib in ("ours", "rl")}
+                for _ in range(SPEED_PAIRS if n == sizes[0] else 1)
+            ]
+            timed = [p for p in pairs if all("calls" in p[lib] for lib in p)]
+            if timed:  # the pair with the median first-call ratio
+                timed.sort(key=lambda p: call_s(p["ours"], 0) / call_s(p["rl"], 0))
+                mine, theirs = timed[(len(timed) - 1) // 2].values()
+            else:
+                mine, theirs = pairs[0].values()
+            raw.append({"n": n, "ours": mine, "rl": theirs, "pairs": pairs})
             if n == sizes[0]:
                 raw[-1]["kernels"] = run_worker("kernels", f, repeat=1, timeout=timeout)
             print(f"  speed n={n}: ours {mine}, rl {theirs}", file=sys.stderr)
@@ -937,6 +949,21 @@ def section_speed(quick: bool) -> dict:
     ]
     if scaling:
         text += [scaling, ""]
+    for r in raw:
+        timed = [p for p in r["pairs"] if all("calls" in p[lib] for lib in p)]
+        if len(timed) > 1:
+            each = "; ".join(
+                f"{t(p['ours'], 0):.2f} / {t(p['rl'], 0):.2f} s = "
+                f"{t(p['ours'], 0) / t(p['rl'], 0):.2f} (second call "
+                f"{t(p['ours'], 1) / t(p['rl'], 1):.2f})"
+                for p in timed
+            )
+            text += [
+                f"At {r['n']:,} points {len(timed)} fresh-process pairs ran one after the other; "
+                "the rows above are the pair with the median first-call ratio. First call, "
+                f"ours / robust_laplacian, pair by pair: {each}.",
+                "",
+            ]
     text += [
         "Peak memory: `resource.getrusage(RUSAGE_SELF).ru_maxrss` of the measuring subprocess "
         "at its end (MiB), covering both calls; `VmHWM` from /proc/self/status is the same "

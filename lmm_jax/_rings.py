@@ -382,12 +382,14 @@ def _pool(name: str, workers: int) -> ThreadPoolExecutor:
 # Frames
 
 
-def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
+def _pca_frames(points: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Local PCA (eq. 1): ``(N, n, 2)`` orthonormal bases of the tangent planes, spanned by the
-    eigenvectors of the two largest eigenvalues of each neighbourhood's covariance."""
+    eigenvectors of the two largest eigenvalues of each neighbourhood's covariance, and
+    ``(N,)`` whether the neighbourhood is collinear (no tangent plane; its basis is arbitrary).
+    """
     n_pts, dim = points.shape
     if dim == 2:  # a planar domain: its own tangent plane
-        return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy()
+        return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy(), np.zeros(n_pts, bool)
 
     coords = np.ascontiguousarray(points.T)
 
@@ -404,16 +406,13 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> np.ndarray:
 
     parts = _in_blocks(eigen, n_pts, knn)
     evals = np.concatenate([p[0] for p in parts])
-    ratio = evals[:, -2] / np.maximum(evals[:, -1], np.finfo(float).tiny)
-    flat = ratio < 1e-10
-    if flat.any():
-        raise ValueError(
-            f"degenerate neighbourhoods: the {knn.shape[1] - 1} nearest neighbours of "
-            f"{np.count_nonzero(flat)} points (first: {_validate._first_bad(flat)}) are "
-            "collinear, so no tangent plane exists there; sample those regions more densely, "
-            "remove the points, or pass a larger k_pca"
-        )
-    return np.concatenate([p[1] for p in parts])
+    # Collinear: all the spread along the largest axis. The spread off it is tested, not the
+    # second eigenvalue alone: where the two smaller coincide, the closed form gets them only
+    # to sqrt(eps) of the largest (lines of points once passed with a ratio of 3e-9), but
+    # their sum, the trace less the largest, to rounding.
+    off_axis = evals[:, :-1].sum(axis=1)
+    collinear = off_axis < 1e-10 * np.maximum(evals[:, -1], np.finfo(float).tiny)
+    return np.concatenate([p[1] for p in parts]), collinear
 
 
 def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
@@ -422,9 +421,10 @@ def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
     smallest, in closed form.
 
     Three times faster than ``np.linalg.eigh`` on 100k small matrices. The eigenvalues come
-    from the trigonometric solution of the characteristic cubic (Smith 1961); where the two
-    larger ones are close (a round neighbourhood) they lose half their digits, but the smallest
-    sits at an extremum of the cosine there and does not (tested against LAPACK). The normal
+    from the trigonometric solution of the characteristic cubic (Smith 1961); where two of
+    them are close they lose half their digits (the larger two in a round neighbourhood, the
+    smaller two in a collinear one), except the one apart, which sits at an extremum of the
+    cosine there (tested against LAPACK). The normal
     is the largest cross product of two rows of ``cov - l3 I``, accurate while ``l3`` is
     separated from ``l2`` (it is, wherever a tangent plane exists).
     """
@@ -1562,13 +1562,15 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     the current ``frames``. Returns the ``REPAIR_PCA_FRAME`` / ``REPAIR_FACING`` bits per point.
     """
     retried = np.zeros(len(pts), np.uint8)
+    # A given normal can be a poor projection plane at a sharp tip, where every neighbour lies
+    # on one side of it and the projected ring opens; retry those in the PCA frame (where
+    # there is one), on the given normal's side (e1 x e2 of the normal frames is the normal),
+    # and keep the rings that close.
     redo = np.flatnonzero(ring[2])
     if redo.size:
-        # A given normal can be a poor projection plane at a sharp tip, where every neighbour
-        # lies on one side of it and the projected ring opens; retry those in the PCA frame,
-        # on the given normal's side (e1 x e2 of the normal frames is the normal), and keep
-        # the rings that close.
-        pca = _pca_frames(pts, knn[redo])
+        pca, collinear = _pca_frames(pts, knn[redo])
+        redo, pca = redo[~collinear], pca[~collinear]
+    if redo.size:
         turned = np.einsum("md,md->m", np.cross(pca[:, :, 0], pca[:, :, 1]), given[redo]) < 0
         frames[redo] = np.where(turned[:, None, None], pca[:, :, ::-1], pca)
         out = rebuild(redo)
@@ -1852,7 +1854,15 @@ def build_rings(
             "e.g. points = np.unique(points, axis=0)"
         )
     if normals is None:
-        frames = _pca_frames(pts, idx[:, : kp + 1])
+        frames, collinear = _pca_frames(pts, idx[:, : kp + 1])
+        if collinear.any():
+            raise ValueError(
+                f"degenerate neighbourhoods: the {kp} nearest neighbours of "
+                f"{np.count_nonzero(collinear)} points (first: "
+                f"{_validate._first_bad(collinear[inv])}) are collinear, so no tangent plane "
+                "exists there; sample those regions more densely, remove the points, or pass "
+                "a larger k_pca"
+            )
     else:
         given = _validate.host_normals(normals, pts.shape)[order]
         frames = _normal_frames(given)

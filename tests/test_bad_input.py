@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import lmm_jax as lmm
 
@@ -152,13 +153,30 @@ def test_volume_and_normals_need_a_surface_in_r3():
         lmm.pca_normals(flat, lmm.build_rings(flat))
 
 
-def test_degenerate_neighbourhoods():
-    """A surface plus a straight line of points: the line has no tangent plane."""
+@pytest.mark.parametrize("direction", [(0, 0, 1), (1, 0, 0), (1, 2, 3)])
+@pytest.mark.parametrize("spacing", [0.01, 1.0])
+def test_degenerate_neighbourhoods(direction, spacing):
+    """A surface plus a straight line of points: the line has no tangent plane. Its points
+    are named in the caller's order, every one whose PCA neighbours all lie on the line.
+
+    (Where the two smaller eigenvalues coincide, the closed-form 3x3 solution has them only
+    to sqrt(eps) of the largest: a line along x with unit spacing passed as a surface.)
+    """
     plane = lmm.planar_grid(12)
-    line = np.zeros((40, 3))
-    line[:, 2] = 5.0 + np.arange(40) * 0.01
-    with pytest.raises(ValueError, match="degenerate neighbourhoods.*collinear"):
-        lmm.build_rings(np.concatenate([plane, line]))
+    line = 5.0 + np.outer(
+        np.arange(40) * spacing, np.asarray(direction) / np.linalg.norm(direction)
+    )
+    points = np.concatenate([plane, line])
+    _, near = cKDTree(points).query(points, k=13)
+    on_line = np.flatnonzero((near >= len(plane)).all(axis=1))
+    first = ", ".join(map(str, on_line[:5]))
+    with pytest.raises(
+        ValueError, match=f"of {on_line.size} points \\(first: {first}, ...\\) are collinear"
+    ):
+        lmm.build_rings(points)
+    # Given normals make the planes: no PCA plane is needed.
+    rings = lmm.build_rings(points, normals=np.tile([0.0, 0.0, 1.0], (len(points), 1)))
+    assert rings.n_points == len(points)
 
 
 def test_build_rings_cannot_be_traced(cloud):

@@ -108,6 +108,15 @@ def kernel_points(points, rings):
     if not hasattr(points, "shape") or not hasattr(points, "dtype"):
         points = np.asarray(points)
     check_dtype("points", points.dtype, allow_int=False)
+    if not np.dtype(points.dtype).isnative:  # e.g. read from a big-endian file: JAX needs native
+        points = np.asarray(points, dtype=np.dtype(points.dtype).newbyteorder("="))
+    if points.dtype not in (np.float32, np.float64):
+        # float16 would be computed in float16 (and its eps marks good triangles degenerate);
+        # long double is no JAX type.
+        raise TypeError(
+            f"points must be float32 or float64 in the kernels, got {points.dtype}; cast it, "
+            "e.g. points.astype(np.float64)"
+        )
     expected = (rings.n_points, rings.dim)
     if tuple(points.shape) != expected:
         raise ValueError(

@@ -128,6 +128,19 @@ def test_rings_used_with_a_different_cloud(cloud):
         lmm.area(np.concatenate([cloud, np.zeros((300, 1))], axis=1), rings)
 
 
+def test_kernels_take_float32_or_float64(cloud):
+    """Byte order is only storage (big-endian arrays come from files): same area. Other
+    float types are refused by name, not computed in float16 or passed to JAX as long double."""
+    rings = lmm.build_rings(cloud)
+    assert float(lmm.area(cloud.astype(">f8"), rings)) == float(lmm.area(cloud, rings))
+    wide = [np.longdouble] if np.dtype(np.longdouble).itemsize > 8 else []
+    for dtype in [np.float16, *wide]:
+        with pytest.raises(
+            TypeError, match=f"float32 or float64 in the kernels, got {np.dtype(dtype)}"
+        ):
+            lmm.area(cloud.astype(dtype), rings)
+
+
 def test_field_shapes_checked(cloud):
     rings = lmm.build_rings(cloud)
     with pytest.raises(ValueError, match="f must have one value per point"):

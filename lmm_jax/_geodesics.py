@@ -131,8 +131,8 @@ def geodesic_path(
         step: step length along the surface; default half the mean ring edge length ``h``.
         k: neighbours in the MLS fit of the surface (at least 6 for a quadratic).
         radius: support of the MLS fit of the distance (a Wendland weight); default ``3 h``.
-        max_steps: a bound on the number of steps; default four times the start's distance in
-            steps, plus 100.
+        max_steps: a bound on the number of steps (a positive integer); default four times the
+            start's distance in steps, plus 100.
 
     Returns:
         float64 ``(m, n)`` polyline from ``start`` to the nearest source, its inner points on the
@@ -183,6 +183,7 @@ def geodesic_path(
     d_start = dist[tree.query(current, k=1)[1]]
     if max_steps is None:
         max_steps = int(4 * d_start / step) + 100
+    max_steps = _validate.integer("max_steps", max_steps, 1, 2**62)
     path = [current]
     for _ in range(max_steps):
         gap, nearest = source_tree.query(current, k=1)

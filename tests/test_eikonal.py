@@ -302,6 +302,10 @@ def test_bad_path_input(ellipsoid, two_spheres):
         lmm.geodesic_path(points, rings, d, 5, radius=1e-6)
     with pytest.raises(RuntimeError, match="max_steps"):
         lmm.geodesic_path(points, rings, d, 5, max_steps=1)
+    with pytest.raises(ValueError, match="max_steps must be in"):
+        lmm.geodesic_path(points, rings, d, 5, max_steps=0)
+    with pytest.raises(TypeError, match="max_steps must be an integer"):
+        lmm.geodesic_path(points, rings, d, 5, max_steps=2.5)
     far, far_rings = two_spheres
     with pytest.raises(ValueError, match="not connected"):
         lmm.geodesic_path(far, far_rings, lmm.distance(far, far_rings, 0), 400)

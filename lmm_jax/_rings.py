@@ -424,9 +424,9 @@ def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
     from the trigonometric solution of the characteristic cubic (Smith 1961); where two of
     them are close they lose half their digits (the larger two in a round neighbourhood, the
     smaller two in a collinear one), except the one apart, which sits at an extremum of the
-    cosine there (tested against LAPACK). The normal
-    is the largest cross product of two rows of ``cov - l3 I``, accurate while ``l3`` is
-    separated from ``l2`` (it is, wherever a tangent plane exists).
+    cosine there (tested against LAPACK). The normal is the largest cross product of two rows
+    of ``cov - l3 I``, accurate while ``l3`` is separated from ``l2`` (it is, wherever a
+    tangent plane exists).
     """
     trace = a00 + a11 + a22
     q = trace / 3

@@ -30,11 +30,18 @@ _DENSE_MAX = 500  # "auto" solves clouds up to this size densely (sparse wins ab
 
 
 def _host_matrices(s_diag, s_off, m_diag, m_off, cols):
-    """``S`` and ``M`` as SciPy CSC arrays from their :class:`RingMatrix` parts (``m_off`` is
-    a 0-d placeholder for the lumped mass matrix)."""
-    s = RingMatrix(np.asarray(s_diag), np.asarray(s_off), np.asarray(cols)).to_scipy("csc")
-    m_off = None if m_off is None or np.ndim(m_off) == 0 else np.asarray(m_off)
-    return s, RingMatrix(np.asarray(m_diag), m_off, np.asarray(cols)).to_scipy("csc")
+    """``S`` and ``M`` as float64 SciPy CSC arrays from their :class:`RingMatrix` parts
+    (``m_off`` is a 0-d placeholder for the lumped mass matrix).
+
+    Float64 whatever the points' dtype: a dense solve in float32 has an absolute eigenvalue
+    error of about eps32 times the largest eigenvalue, which the stiffest ring sets (on 500
+    random sphere points ``"dense"`` in float32 was 4.3e-4 off float64, relative; in float64
+    from the same float32 matrices 9e-7, their own rounding).
+    """
+    f64 = functools.partial(np.asarray, dtype=np.float64)
+    s = RingMatrix(f64(s_diag), f64(s_off), np.asarray(cols)).to_scipy("csc")
+    m_off = None if m_off is None or np.ndim(m_off) == 0 else f64(m_off)
+    return s, RingMatrix(f64(m_diag), m_off, np.asarray(cols)).to_scipy("csc")
 
 
 def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
@@ -380,7 +387,12 @@ def eigs(
             preconditioner: only sparse products, QR and small ``eigh``, so no host round trip
             and it runs under ``jax.vmap`` and on accelerators; lumped mass matrix only,
             ``k <= N / 3 - 10``; in float32 the eigenvalues come within about 1e-4 of
-            float64's) or ``"auto"``: SciPy dense up to 500 points, sparse above.
+            float64's) or ``"auto"``: SciPy dense up to 500 points, sparse above. The SciPy
+            methods solve in float64 whatever the points' dtype (the result is rounded to
+            it); the JAX ones in the points' dtype, and ``"jax-dense"`` in float32 has an
+            absolute eigenvalue error of about eps32 times the largest eigenvalue, which the
+            stiffest ring sets: relative errors of 7e-5, 4.5e-3 and 9% on 200, 500 and 4000
+            random sphere points (lumped; 40% consistent at 4000). Use it in float64.
             ``auto`` never picks the JAX paths: on the CPU both are slower than SciPy (LOBPCG
             took 16 s against 0.6 s for a 16k random sphere, k = 20), and no accelerator has
             been measured yet (``benchmarks/device_eigs.py`` is the check to run on one).

@@ -88,6 +88,19 @@ def test_eigenvectors_m_orthonormal_and_dense_matches_sparse(ellipsoid):
     )
 
 
+@pytest.mark.parametrize("method", ["dense", "sparse"])
+def test_float32_points_solved_in_float64_on_the_host(method):
+    """From float32 points the host solvers give float32 eigenpairs as accurate as the float32
+    matrices allow. (In float32 arithmetic ``"dense"`` was 4.3e-4 off here: its absolute
+    error is eps32 times the largest eigenvalue, about 1e5 on random points.)"""
+    points = lmm.random_sphere(500, seed=5)
+    rings = lmm.build_rings(points)
+    ref, _ = lmm.eigs(points, rings, 16, method="dense")
+    vals, vecs = lmm.eigs(points.astype(np.float32), rings, 16, method=method)
+    assert vals.dtype == vecs.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(vals)[1:], np.asarray(ref)[1:], rtol=3e-6)
+
+
 def test_stiffness_matrix_properties(ellipsoid):
     points, rings = ellipsoid
     for sym in ("select", "average", "elements"):

@@ -1,5 +1,6 @@
 """Structure of the Rings: pattern, twins, orientation, boundary, tiling, pytree."""
 
+import warnings
 from collections import Counter
 
 import jax
@@ -200,8 +201,8 @@ def test_touching_spheres_both_outward():
 def test_facing_rings_weaken_a_bridge_across_a_narrow_gap():
     """Two unit spheres 0.1 apart (about two thirds of the spacing of their 3000 points each):
     the first rings bridge the gap and give a spurious low mode; rebuilding the rings that
-    reach a point facing them across the outside halves it, and the rest of the spectrum is
-    that of two unit spheres."""
+    reach a point facing them across the outside at least halves it (now it cuts the bridge:
+    two components, lambda_1 = 0), and the rest of the spectrum is that of two unit spheres."""
     points, _ = _sphere_pair(0.1)
     bridged = lmm.build_rings(points, separate_gaps=False)
     assert bridged.n_components == 1
@@ -209,9 +210,11 @@ def test_facing_rings_weaken_a_bridge_across_a_narrow_gap():
     assert spurious > 0.08  # measured 0.115
     rings = lmm.build_rings(points)
     assert rings.stats()["facing"] > 0
-    values = np.asarray(lmm.eigs(points, rings, 8)[0])
-    assert values[1] < 0.5 * spurious  # measured 0.048
-    np.testing.assert_allclose(values[2:7], 2.0, rtol=0.01)  # the bridge perturbs the sixth
+    with warnings.catch_warnings():  # the expected one, once the bridge is cut
+        warnings.filterwarnings("ignore", "the cloud's rings form 2 connected components")
+        values = np.asarray(lmm.eigs(points, rings, 8)[0])
+    assert values[1] < 0.5 * spurious  # measured 0.048, then 0 once the bridge was cut
+    np.testing.assert_allclose(values[2:7], 2.0, rtol=0.01)
 
 
 def test_facing_rings_leave_a_thin_part_alone():

@@ -416,7 +416,10 @@ def eigs(
         raises ``ValueError`` (with ``method="jax-dense"``, which solves densely in JAX, its
         gradient is NaN instead); ``eigs`` cannot see eigenvalue ``k + 1``, so ask for one
         more pair than you differentiate. The sign of each eigenvector (largest entry positive)
-        is held fixed, so its derivative is that of a smooth branch.
+        is held fixed, so its derivative is that of a smooth branch. Reverse mode only:
+        ``jax.jvp``, ``jax.jacfwd`` and ``jax.hessian`` raise ``TypeError`` (a custom VJP
+        has no forward mode); with ``method="jax-dense"`` a Hessian-vector product as
+        ``jax.jvp`` of ``jax.grad`` works.
 
     Raises:
         TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points; in the

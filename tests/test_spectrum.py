@@ -176,6 +176,23 @@ def test_eigenvector_gradients(ellipsoid, rng, method, lumped):
     np.testing.assert_allclose(jax.jit(jax.grad(loss))(jnp.asarray(points)), grad, atol=1e-9)
 
 
+def test_reverse_mode_only_and_dense_hessian_vector_products(ellipsoid, rng):
+    """A custom VJP has no forward mode: ``jax.jvp`` says so. With ``method="jax-dense"`` the
+    backward pass is plain JAX, so ``jvp`` of ``grad`` (a Hessian-vector product) works and
+    agrees with central differences of the gradient."""
+    points, rings = ellipsoid
+    direction = rng.standard_normal(points.shape)
+    direction = jnp.asarray(direction / np.linalg.norm(direction))
+    with pytest.raises(TypeError, match="forward-mode"):
+        jax.jvp(lambda p: lmm.eigs(p, rings, 4)[0], (jnp.asarray(points),), (direction,))
+    small = lmm.random_ellipsoid(300, axes=(1.0, 0.8, 0.6), seed=12)
+    rings = lmm.build_rings(small)
+    grad = jax.jit(jax.grad(lambda p: lmm.eigs(p, rings, 6, method="jax-dense")[0][1]))
+    hvp = np.asarray(jax.jit(lambda p: jax.jvp(grad, (p,), (direction[:300],))[1])(small))
+    fd = np.asarray(_fd(lambda p: np.asarray(grad(p)), small, direction[:300]))
+    assert np.linalg.norm(hvp - fd) <= 1e-5 * np.linalg.norm(fd)
+
+
 def test_eigenvector_of_a_repeated_eigenvalue_has_no_gradient(ico10):
     points, rings = ico10  # lambda_1 = lambda_2 = lambda_3 on the icosphere, to rounding
     with pytest.raises(ValueError, match="eigenvector 2 belongs to a repeated eigenvalue"):

@@ -176,20 +176,19 @@ def test_eigenvector_gradients(ellipsoid, rng, method, lumped):
     np.testing.assert_allclose(jax.jit(jax.grad(loss))(jnp.asarray(points)), grad, atol=1e-9)
 
 
-def test_reverse_mode_only_and_dense_hessian_vector_products(ellipsoid, rng):
+def test_reverse_mode_only_and_dense_hessian_vector_products(rng):
     """A custom VJP has no forward mode: ``jax.jvp`` says so. With ``method="jax-dense"`` the
     backward pass is plain JAX, so ``jvp`` of ``grad`` (a Hessian-vector product) works and
     agrees with central differences of the gradient."""
-    points, rings = ellipsoid
+    points = jnp.asarray(lmm.random_ellipsoid(300, axes=(1.0, 0.8, 0.6), seed=12))
+    rings = lmm.build_rings(points)
     direction = rng.standard_normal(points.shape)
     direction = jnp.asarray(direction / np.linalg.norm(direction))
     with pytest.raises(TypeError, match="forward-mode"):
-        jax.jvp(lambda p: lmm.eigs(p, rings, 4)[0], (jnp.asarray(points),), (direction,))
-    small = lmm.random_ellipsoid(300, axes=(1.0, 0.8, 0.6), seed=12)
-    rings = lmm.build_rings(small)
+        jax.jvp(lambda p: lmm.eigs(p, rings, 4)[0], (points,), (direction,))
     grad = jax.jit(jax.grad(lambda p: lmm.eigs(p, rings, 6, method="jax-dense")[0][1]))
-    hvp = np.asarray(jax.jit(lambda p: jax.jvp(grad, (p,), (direction[:300],))[1])(small))
-    fd = np.asarray(_fd(lambda p: np.asarray(grad(p)), small, direction[:300]))
+    hvp = np.asarray(jax.jit(lambda p: jax.jvp(grad, (p,), (direction,))[1])(points))
+    fd = np.asarray(_fd(lambda p: np.asarray(grad(p)), points, direction))
     assert np.linalg.norm(hvp - fd) <= 1e-5 * np.linalg.norm(fd)
 
 

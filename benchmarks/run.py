@@ -846,7 +846,7 @@ def section_speed(quick: bool) -> dict:
                 {lib: run_worker(lib, f, repeat=2, timeout=timeout) for lib in ("ours", "rl")}
                 for _ in range(SPEED_PAIRS if n == sizes[0] else 1)
             ]
-            timed = [p for p in pairs if all("calls" in p[lib] for lib in p)]
+            timed = timed_pairs(pairs)
             if timed:  # the pair with the median first-call ratio
                 timed.sort(key=lambda p: call_s(p["ours"], 0) / call_s(p["rl"], 0))
                 mine, theirs = timed[(len(timed) - 1) // 2].values()
@@ -950,7 +950,7 @@ def section_speed(quick: bool) -> dict:
     if scaling:
         text += [scaling, ""]
     for r in raw:
-        timed = [p for p in r["pairs"] if all("calls" in p[lib] for lib in p)]
+        timed = timed_pairs(r["pairs"])
         if len(timed) > 1:
             each = "; ".join(
                 f"{t(p['ours'], 0):.2f} / {t(p['rl'], 0):.2f} s = "
@@ -1070,6 +1070,11 @@ def race(points: np.ndarray, repeats: int) -> tuple[float, float]:
         t_ours.append(timed(one)[1])
         t_rl.append(timed(robust_laplacian.point_cloud_laplacian, points)[1])
     return min(t_ours), min(t_rl)
+
+
+def timed_pairs(pairs: list) -> list:
+    """The pairs of worker results in which both workers timed their calls."""
+    return [p for p in pairs if all("calls" in res for res in p.values())]
 
 
 def call_s(r: dict, i: int, key: str = "total_s"):

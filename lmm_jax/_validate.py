@@ -108,8 +108,7 @@ def kernel_points(points, rings):
     if not hasattr(points, "shape") or not hasattr(points, "dtype"):
         points = np.asarray(points)
     check_dtype("points", points.dtype, allow_int=False)
-    if not np.dtype(points.dtype).isnative:  # e.g. read from a big-endian file: JAX needs native
-        points = np.asarray(points, dtype=np.dtype(points.dtype).newbyteorder("="))
+    points = native(points)
     if points.dtype not in (np.float32, np.float64):
         # float16 would be computed in float16 (and its eps marks good triangles degenerate);
         # long double is no JAX type.
@@ -137,6 +136,13 @@ def kernel_points(points, rings):
         )
     # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
     return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)
+
+
+def native(a):
+    """``a`` in native byte order: JAX takes no other (big-endian arrays come from files)."""
+    if isinstance(a, np.ndarray) and not a.dtype.isnative:
+        return a.astype(a.dtype.newbyteorder("="))
+    return a
 
 
 def point_field(name: str, values, n_points: int, dtype):

@@ -141,6 +141,18 @@ def test_kernels_take_float32_or_float64(cloud):
             lmm.area(cloud.astype(dtype), rings)
 
 
+def test_matrix_products_check_their_vector(cloud):
+    """``M @ x`` with the wrong leading size broadcast and clamped its gathers: a (300, 300)
+    array from x of shape (1, 300). Byte order is only storage."""
+    mass = lmm.mass_matrix(cloud, lmm.build_rings(cloud))
+    for bad in (np.ones((1, 300)), np.ones(299), 1.0):
+        with pytest.raises(ValueError, match="x must have shape \\(300,\\) or \\(300, ...\\)"):
+            mass @ bad
+    with pytest.raises(TypeError, match="x must be real"):
+        mass @ np.ones(300, complex)
+    np.testing.assert_array_equal(mass @ np.ones(300, ">f8"), mass @ np.ones(300))
+
+
 def test_field_shapes_checked(cloud):
     rings = lmm.build_rings(cloud)
     with pytest.raises(ValueError, match="f must have one value per point"):

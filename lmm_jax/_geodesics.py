@@ -180,7 +180,13 @@ def geodesic_path(
         if not (isinstance(value, numbers.Real) and np.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive length, got {value!r}")
     source_tree = cKDTree(pts[sources])
-    d_start = dist[tree.query(current, k=1)[1]]
+    off, nearest_point = tree.query(current, k=1)
+    if off > radius:
+        raise ValueError(
+            f"start is {off:.3g} from the nearest point of the cloud, beyond the fit's radius "
+            f"{radius:.3g}: give a point on (or near) the sampled surface, or a point index"
+        )
+    d_start = dist[nearest_point]
     if max_steps is None:
         max_steps = int(4 * d_start / step) + 100
     max_steps = _validate.integer("max_steps", max_steps, 1, 2**62)

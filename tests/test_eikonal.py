@@ -292,6 +292,8 @@ def test_bad_path_input(ellipsoid, two_spheres):
         lmm.geodesic_path(points, rings, d, 600)
     with pytest.raises(ValueError, match="start"):
         lmm.geodesic_path(points, rings, d, np.array([1.0, 0.0]))
+    with pytest.raises(ValueError, match="start is .* from the nearest point of the cloud"):
+        lmm.geodesic_path(points, rings, d, np.array([10.0, 10.0, 10.0]))
     with pytest.raises(ValueError, match="step"):
         lmm.geodesic_path(points, rings, d, 5, step=-1.0)
     with pytest.raises(ValueError, match="k must be"):

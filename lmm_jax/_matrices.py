@@ -46,16 +46,11 @@ class RingMatrix:
         return (n, n)
 
     def matvec(self, x: jax.Array) -> jax.Array:
-        """``A @ x`` for real ``x`` of shape ``(N,)`` or ``(N, ...)``; differentiable, jit-able."""
-        if not hasattr(x, "shape") or not hasattr(x, "dtype"):
-            x = np.asarray(x)
-        _validate.check_dtype("x", x.dtype, allow_int=True)
-        n = self.shape[0]
-        if x.ndim == 0 or x.shape[0] != n:
-            # Another leading size would broadcast against the diagonal, and the gathers of
-            # the off-diagonal clamp their indices: a wrong result, not an error.
-            raise ValueError(f"x must have shape ({n},) or ({n}, ...), got {tuple(x.shape)}")
-        x = jnp.asarray(_validate.native(x))
+        """``A @ x`` for real ``x`` of shape ``(N,)`` or ``(N, ...)``, in the matrix's dtype;
+        differentiable, jit-able."""
+        # Checked: another leading size would broadcast against the diagonal, and the gathers
+        # of the off-diagonal clamp their indices (a wrong result, not an error).
+        x = _validate.point_field("x", x, self.shape[0], self.diagonal.dtype)
         d = self.diagonal.reshape(self.diagonal.shape + (1,) * (x.ndim - 1))
         out = d * x
         if self.offdiag is not None:

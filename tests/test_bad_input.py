@@ -146,7 +146,7 @@ def test_matrix_products_check_their_vector(cloud):
     array from x of shape (1, 300). Byte order is only storage."""
     mass = lmm.mass_matrix(cloud, lmm.build_rings(cloud))
     for bad in (np.ones((1, 300)), np.ones(299), 1.0):
-        with pytest.raises(ValueError, match="x must have shape \\(300,\\) or \\(300, ...\\)"):
+        with pytest.raises(ValueError, match="x must have one value per point"):
             mass @ bad
     with pytest.raises(TypeError, match="x must be real"):
         mass @ np.ones(300, complex)

@@ -1770,8 +1770,11 @@ def build_rings(
         k: neighbours per point. ``None`` (default) adapts per point: start at 12 and double
             where the ring is open or not certain, up to ``k_max``. An integer uses exactly that
             many neighbours everywhere (the paper's fixed K), in ``[3, N - 1]``.
-        k_pca: neighbours of the PCA tangent estimate (eq. 1); default ``min(12, N - 1)``, or
-            ``k`` when ``k`` is given.
+        k_pca: neighbours of the PCA tangent estimate (eq. 1); default ``min(12, N // 2)``,
+            or ``k`` when ``k`` is given. (On a cloud of fewer than 24 points a neighbourhood of
+            all the others has no plane: the 12 vertices of an icosahedron, or a cube's 8,
+            came out with nearly every ring open and 41% or 67% of the area missing; with
+            ``N // 2`` both come out exact.)
         k_max: cap of the adaptive K; default ``min(96, N - 1)``.
         normals: optional ``(N, 3)`` normals of a cloud in R^3 (e.g. from a scanner, or a mesh's
             vertex normals), used for the tangent planes instead of the PCA estimate (eq. 1);
@@ -1819,7 +1822,7 @@ def build_rings(
         k0 = min(_K_START, k_max)
     else:
         k0 = k_max = _validate.integer("k", k, 3, n_pts - 1)
-    kp = min(_K_START, n_pts - 1) if k is None else k0
+    kp = min(_K_START, n_pts // 2) if k is None else k0
     kp = _validate.integer("k_pca", kp if k_pca is None else k_pca, 2, n_pts - 1)
 
     centred = pts - pts.mean(axis=0)

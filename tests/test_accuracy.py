@@ -52,6 +52,25 @@ def test_table1_flat_torus_r4(m, paper_area, paper_error):
     assert area == pytest.approx(exact_mesh, rel=1e-12)
 
 
+@pytest.mark.parametrize("shape", ["cube", "icosahedron"])
+def test_tiny_polyhedra_exact(shape):
+    """A cloud of a polyhedron's vertices is its own mesh: the rings are its faces (the cube's
+    split in two), so area and volume come out exact. With a PCA neighbourhood of all the
+    other points, nearly every ring opened and 41% (icosahedron) or 67% (cube) of the area
+    was missing."""
+    if shape == "cube":
+        points = np.array([[i, j, k] for i in (-1, 1) for j in (-1, 1) for k in (-1, 1)], float)
+        area, volume = 24.0, 8.0
+    else:
+        points = lmm.icosphere(1)  # the 12 vertices, on the unit sphere
+        edge = 4 / np.sqrt(10 + 2 * np.sqrt(5))
+        area, volume = 5 * np.sqrt(3) * edge**2, 5 / 12 * (3 + np.sqrt(5)) * edge**3
+    rings = lmm.build_rings(points)
+    assert rings.n_boundary == 0
+    assert float(lmm.area(points, rings)) == pytest.approx(area, rel=1e-12)
+    assert float(lmm.volume(points, rings)) == pytest.approx(volume, rel=1e-12)
+
+
 def test_random_sphere_area_16k():
     points = lmm.random_sphere(16000, seed=5)
     rings = lmm.build_rings(points)

@@ -2,8 +2,11 @@
 
 from __future__ import annotations
 
+import functools
 import re
 import sys
+import zipfile
+from pathlib import Path
 
 import jax
 import meshio  # a dev dependency: writes the mesh formats read through the optional extra io
@@ -77,6 +80,11 @@ def _write(kind: str, path, points, faces) -> None:
         np.savetxt(path, points, fmt="%.17g", header="a sphere\nx y z")  # '# ' comment lines
     elif kind == "txt-header":
         np.savetxt(path, points, fmt="%.17g", header="x y z", comments="")
+    elif kind == "csv-bom":  # a spreadsheet export: byte-order mark, then the header
+        text = "x,y,z\n" + "".join(",".join(f"{c:.17g}" for c in p) + "\n" for p in points)
+        path.write_text(text, encoding="utf-8-sig")
+    elif kind == "obj-weights":  # "v x y z w" (w a weight, 1 by default), as some writers do
+        path.write_text("".join(f"v {x:.17g} {y:.17g} {z:.17g} 1\n" for x, y, z in points))
     elif kind in ("ply-ascii", "ply-binary"):
         meshio.write_points_cells(
             path, points, [("triangle", faces.astype(np.int32))], binary=kind == "ply-binary"
@@ -93,6 +101,8 @@ FORMATS = {
     "xyz": "xyz",
     "txt-comments": "txt",
     "txt-header": "txt",
+    "csv-bom": "csv",
+    "obj-weights": "obj",
     "ply-ascii": "ply",
     "ply-binary": "ply",
     "obj": "obj",
@@ -397,7 +407,54 @@ def _bad_files(tmp_path, points):
             "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n"
         ),  # fmt: skip
     )
-    add("broken.off", ["cannot read as OFF"], lambda p: p.write_text("OFF\n3 1\n0 0 0\n"))
+    add("broken.off", ["counts line", "'3 1'"], lambda p: p.write_text("OFF\n3 1\n0 0 0\n"))
+    # Headers that made meshio exit the interpreter (SystemExit), or that it read silently
+    # wrong: counts that are not the data's, a first row taken for a header.
+    ply = "ply\nformat {} 1.0\nelement vertex {}\n" + "".join(
+        f"property float {c}\n" for c in "xyz"
+    )
+    rows = "".join(f"{x} {y} {z}\n" for x, y, z in points[:5])
+    for name, fmt, count, words in (
+        ("count.ply", "ascii", "abc", ["bad PLY element line", "'element vertex abc'"]),
+        ("negative.ply", "ascii", "-5", ["bad PLY element line"]),
+        ("format.ply", "weird", "5", ["PLY format line", "weird"]),
+        ("high.ply", "ascii", "7", ["declares 7 vertices", "5 data lines"]),
+        ("low.ply", "ascii", "3", ["declares 3 vertices", "5 data lines"]),
+        ("short.ply", "binary_little_endian", "7", ["declares 7", "5 readable vertices"]),
+    ):
+        body = points[:5].astype("<f4").tobytes() if fmt != "ascii" else rows.encode()
+        data = (ply.format(fmt, count) + "end_header\n").encode() + body
+        add(name, words, functools.partial(Path.write_bytes, data=data))
+    add("noheader.off", ["not an OFF file"], lambda p: p.write_text(rows))
+    add("negative.off", ["counts line", "'-5 0 0'"], lambda p: p.write_text(f"OFF\n-5 0 0\n{rows}"))
+    add(
+        "low.off",
+        ["declares 3 vertices", "5 data lines"],
+        lambda p: p.write_text(f"OFF\n3 0 0\n{rows}"),
+    )
+    add(
+        "flat.obj", ["need x, y and z", "2 values"], lambda p: p.write_text("v 0 1\nv 1 0\nv 1 1\n")
+    )
+    add(
+        "firstrow.xyz",
+        ["line 1 is not numeric", "'0 abc 1'"],
+        lambda p: p.write_text("0 abc 1\n" + rows),
+    )
+    add(
+        "member.npz",
+        ["member 'points' is not a .npy array"],
+        lambda p: zipfile.ZipFile(p, "w").writestr("points.npy", b"not an array"),
+    )
+    add(
+        "text.npz",
+        ["no array named 'points'", "readme.txt (not an array)"],
+        lambda p: zipfile.ZipFile(p, "w").writestr("readme.txt", b"hello"),
+    )
+    add(
+        "times.npy",
+        ["real numeric array", "timedelta64"],
+        lambda p: np.save(p, np.zeros((5, 3), "m8[s]")),
+    )
     # Files that read but that the library rejects (its ValueError / TypeError).
     add("line.csv", ["n >= 2"], lambda p: np.savetxt(p, points[:, 0]))
     add("twins.npy", ["duplicate", "np.unique"], lambda p: np.save(p, np.vstack([points] * 2)))

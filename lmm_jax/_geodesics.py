@@ -149,7 +149,9 @@ def geodesic_path(
         raise ValueError(
             f"points has shape {pts.shape} but rings were built for {(rings.n_points, rings.dim)}"
         )
-    dist = np.asarray(distance, dtype=np.float64)
+    dist = np.asarray(distance)
+    _validate.check_dtype("distance", dist.dtype, allow_int=True)
+    dist = dist.astype(np.float64)
     if dist.shape != (rings.n_points,):
         raise ValueError(f"distance must have shape ({rings.n_points},), got {dist.shape}")
     if np.isnan(dist).any():
@@ -164,7 +166,12 @@ def geodesic_path(
         if not np.isfinite(dist[start_index]):
             raise ValueError(f"start {start_index} is not connected to any source (distance inf)")
     else:
-        current = np.asarray(start, dtype=np.float64)
+        current = np.asarray(start)
+        if current.dtype.kind not in "fiu":
+            raise TypeError(
+                f"start must be a point index or a point of shape ({rings.dim},), got {start!r}"
+            )
+        current = current.astype(np.float64)
         if current.shape != (rings.dim,) or not np.isfinite(current).all():
             raise ValueError(
                 f"start must be a point index or a finite point of shape ({rings.dim},)"

@@ -89,7 +89,9 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
     g22 = sum(b * b for b in e2)
     det = g11 * g22 - g12 * g12  # Gram determinant: |e1 x e2|^2 in any R^n
     eps = jnp.finfo(points.dtype).eps
-    valid = rings.triangle_mask & (det > (100 * eps) ** 2 * g11 * g22)
+    # Written as "not degenerate", so that a NaN coordinate (traced, so not caught on entry)
+    # makes its triangles NaN, not zero: NaN in, NaN out, never a finite wrong sum.
+    valid = rings.triangle_mask & ~(det <= (100 * eps) ** 2 * g11 * g22)
     det_safe = jnp.where(valid, det, 1.0)
     return _Parts(
         e1=e1,

@@ -40,7 +40,7 @@ def integrate(
     """
     points = _validate.kernel_points(points, rings)
     f = _validate.point_field("f", f, rings.n_points, points.dtype)
-    m = mass_matrix(points, rings, lumped=lumped)
+    m = mass_matrix(points, rings, lumped=_validate.flag("lumped", lumped))
     if g is None:
         w = m @ jnp.ones(rings.n_points, points.dtype)
         return jnp.tensordot(w, f, axes=(0, 0))
@@ -139,8 +139,10 @@ def volume(
         ValueError: the cloud is not in R^3, or some rings are open (not a closed surface), or
             an unknown method.
     """
+    points = _validate.kernel_points(points, rings)
     if method not in ("tetra", "pca"):
         raise ValueError(f"method must be 'tetra' or 'pca', got {method!r}")
+    allow_open = _validate.flag("allow_open", allow_open)
     if rings.dim != 3:
         raise ValueError(f"volume needs a closed surface in R^3, but points live in R^{rings.dim}")
     if rings.n_boundary and not allow_open:
@@ -149,7 +151,7 @@ def volume(
             "points, see rings.boundary); a surface with boundary encloses no volume "
             "(pass allow_open=True if the surface is closed and only a few rings failed)"
         )
-    return _volume(_validate.kernel_points(points, rings), rings, method)
+    return _volume(points, rings, method)
 
 
 @functools.partial(jax.jit, static_argnames="method")

@@ -146,7 +146,8 @@ def mass_matrix(points: jax.Array, rings: Rings, lumped: bool = False) -> RingMa
         :class:`RingMatrix`, symmetric, positive on the diagonal, in the dtype of ``points``.
         Differentiable with respect to ``points``; jit- and vmap-able.
     """
-    return _mass(_validate.kernel_points(points, rings), rings, lumped)
+    points = _validate.kernel_points(points, rings)
+    return _mass(points, rings, _validate.flag("lumped", lumped))
 
 
 @functools.partial(jax.jit, static_argnames="lumped")

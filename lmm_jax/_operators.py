@@ -124,6 +124,7 @@ def laplacian(
     """
     points = _validate.kernel_points(points, rings)
     f, shape = _channels("f", f, rings, points.dtype)
+    normalized = _validate.flag("normalized", normalized)
     return _laplacian(points, rings, f, normalized).reshape((rings.n_points,) + shape)
 
 

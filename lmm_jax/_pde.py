@@ -12,6 +12,7 @@ import functools
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jax.scipy.sparse.linalg import cg
 
 from . import _validate
@@ -21,10 +22,20 @@ from ._rings import Rings
 __all__ = ["poisson", "heat"]
 
 
+def _cg(operator, rhs, x0, tol, maxiter):
+    """Conjugate gradients (implicit derivatives), NaN where the problem has NaN in it."""
+    x, _ = cg(operator, rhs, x0=x0, tol=tol, maxiter=maxiter)
+    # CG stops at once on a NaN residual and returns x0, a finite wrong answer for NaN data
+    # (traced, so not checked on entry). One product with the operator shows it.
+    ok = jnp.all(jnp.isfinite(rhs)) & jnp.all(jnp.isfinite(operator(rhs)))
+    return jnp.where(ok, x, jnp.nan)
+
+
 def _check_solver(tol: float | None, maxiter: int | None, dtype) -> float:
     """Validate the CG settings; ``tol=None`` is 1e-10 in float64 and 1e-5 in float32."""
     if tol is None:
         tol = 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+    tol = _validate.real("tol", tol)
     if not 0 < tol < 1:
         raise ValueError(f"tol must be in (0, 1), got {tol}")
     if maxiter is not None:
@@ -67,6 +78,7 @@ def poisson(
     if f.ndim != 1:
         raise ValueError(f"f must have shape ({rings.n_points},), got {f.shape}")
     tol = _check_solver(tol, maxiter, points.dtype)
+    lumped = _validate.flag("lumped", lumped)
     if rings.n_components > 1:
         raise ValueError(
             f"poisson needs a connected cloud, but the rings form {rings.n_components} "
@@ -86,8 +98,7 @@ def _poisson(points, rings, f, lumped, symmetrize, tol, maxiter):
     def operator(u):
         return s @ u + w * (jnp.dot(w, u) / total)
 
-    u, _ = cg(operator, rhs, tol=tol, maxiter=maxiter)
-    return u
+    return _cg(operator, rhs, jnp.zeros_like(rhs), tol, maxiter)
 
 
 def heat(
@@ -103,6 +114,13 @@ def heat(
     maxiter: int | None = None,
 ) -> jax.Array:
     """Heat flow ``du/dt = Delta u`` by implicit Euler: ``(M + dt S) u_{n+1} = M u_n``.
+
+    The flow keeps the mean ``c = (1^T M u0) / (1^T M 1)`` and takes the rest, ``v = u - c``
+    (of zero ``M``-mean), to zero. Each step solves for ``v`` with ``(M + dt S)`` scaled by
+    ``1 / (1 + dt)`` and a rank-one term ``dt M 1 1^T M / (1^T M 1)`` added, which vanishes on
+    the solution: the operator then stays positive definite and of bounded scale however
+    large ``dt``, so a long time gives the mean (``M + dt S`` alone lost ``M`` in rounding
+    from ``dt`` ~ 1e16 on and gave constants off the mean, then NaN). Same solution otherwise.
 
     Args:
         points: ``(N, n)`` float.
@@ -122,8 +140,13 @@ def heat(
         raise ValueError(f"u0 must have shape ({rings.n_points},), got {u0.shape}")
     steps = _validate.integer("steps", steps, 1, 10**6)
     tol = _check_solver(tol, maxiter, points.dtype)
-    if not isinstance(t, jax.core.Tracer) and not float(t) > 0:
-        raise ValueError(f"t must be positive, got {t}")
+    lumped = _validate.flag("lumped", lumped)
+    t = _validate.real("t", t)
+    if not isinstance(t, jax.core.Tracer) and not (np.isfinite(t) and t > 0):
+        raise ValueError(
+            f"t must be positive and finite, got {t} (as t grows the flow tends to the "
+            "M-weighted mean of u0)"
+        )
     return _heat(
         points, rings, u0, jnp.asarray(t, points.dtype), steps, lumped, symmetrize, tol, maxiter
     )
@@ -133,11 +156,17 @@ def heat(
 def _heat(points, rings, u0, t, steps, lumped, symmetrize, tol, maxiter):
     s = stiffness_matrix(points, rings, symmetrize)
     m = mass_matrix(points, rings, lumped=lumped)
+    w = m @ jnp.ones_like(u0)  # M 1
+    total = jnp.sum(w)
+    mean = jnp.dot(w, u0) / total
     dt = t / steps
+    a, b = 1.0 / (1.0 + dt), dt / (1.0 + dt)  # (M + dt S) / (1 + dt) = a M + b S
 
-    def step(u, _):
-        u, _ = cg(lambda x: m @ x + dt * (s @ x), m @ u, x0=u, tol=tol, maxiter=maxiter)
-        return u, None
+    def operator(x):
+        return a * (m @ x) + b * (s @ x + w * (jnp.dot(w, x) / total))
 
-    u, _ = jax.lax.scan(step, u0, None, length=steps)
-    return u
+    def step(v, _):  # v_{n+1} = (M + dt S)^(-1) M v_n = a (a M + b S')^(-1) M v_n
+        return a * _cg(operator, m @ v, v, tol, maxiter), None
+
+    v, _ = jax.lax.scan(step, u0 - mean, None, length=steps)
+    return mean + v

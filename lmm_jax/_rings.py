@@ -227,8 +227,10 @@ class Rings:
         """
         n, t_old, _ = self.triangles.shape
         j_old = self.neighbors.shape[1]
+        # No ring has more than N - 1 neighbours or triangles: a wider padding is a mistake
+        # (10**12 slots asked for petabytes).
         for name, new, old in (("triangles", triangles, t_old), ("neighbors", neighbors, j_old)):
-            _validate.integer(name, new, old, sys.maxsize)
+            _validate.integer(name, new, old, max(old, n - 1))
         rows = np.arange(n, dtype=np.int32)[:, None]
 
         def widen(a, width, fill):
@@ -1813,6 +1815,8 @@ def build_rings(
     """
     pts = _validate.host_points(points)
     n_pts, dim = pts.shape
+    separate_gaps = _validate.flag("separate_gaps", separate_gaps)
+    verbose = _validate.flag("verbose", verbose)
     if k is None:
         k_max = (
             min(_K_MAX, n_pts - 1)

@@ -44,11 +44,19 @@ def _host_matrices(s_diag, s_off, m_diag, m_off, cols):
     return s, RingMatrix(f64(m_diag), m_off, np.asarray(cols)).to_scipy("csc")
 
 
+def _finite(*arrays) -> bool:
+    # Only traced points reach the host callbacks unchecked: for NaN or infinite ones they
+    # return NaN, as the other kernels do under jit, not a SciPy error inside the callback.
+    return all(np.isfinite(a).all() for a in arrays)
+
+
 def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
     """The k smallest eigenpairs of ``S v = lambda M v`` on the host (NumPy in, NumPy out)."""
     dtype = np.asarray(s_diag).dtype
+    n = np.shape(s_diag)[0]
+    if not _finite(s_diag, s_off, m_diag, m_off):
+        return np.full(k, np.nan, dtype), np.full((n, k), np.nan, dtype)
     s, m = _host_matrices(s_diag, s_off, m_diag, m_off, cols)
-    n = s.shape[0]
     if method == "dense":
         vals, vecs = scipy.linalg.eigh(s.toarray(), m.toarray(), subset_by_index=[0, k - 1])
     else:
@@ -109,8 +117,8 @@ _LOBPCG_DEGREE = 24
 _LOBPCG_TOL = {np.dtype(np.float64): 1e-10, np.dtype(np.float32): 1e-4}
 
 
-def _lobpcg_failed(converged, iterations):
-    if not bool(np.all(converged)):
+def _lobpcg_failed(converged, iterations, finite):
+    if bool(finite) and not bool(np.all(converged)):
         raise RuntimeError(
             f"eigs: LOBPCG did not converge in {int(np.max(iterations))} iterations; try "
             "method='sparse' or a smaller k"
@@ -188,8 +196,8 @@ def _lobpcg(s, m, k, block, max_iter, degree):
         return r, jnp.linalg.norm(r[:, :k], axis=0) <= tol * theta[k - 1] + floor
 
     def cond(state):
-        i, _, _, _, _, _, done = state
-        return (i < max_iter) & ~jnp.all(done)
+        i, theta, _, _, _, _, done = state
+        return (i < max_iter) & ~jnp.all(done) & jnp.all(jnp.isfinite(theta))
 
     def body(state):
         i, theta, x, ax, p, r, _ = state
@@ -212,10 +220,11 @@ def _jax_lobpcg(s: RingMatrix, m: RingMatrix, k: int):
     vals, vecs, converged, iterations = _lobpcg(
         s, m, k, block, max_iter=_LOBPCG_MAX_ITER, degree=_LOBPCG_DEGREE
     )
+    finite = jnp.all(jnp.isfinite(vals))  # NaN points (traced): NaN out, no error
     if isinstance(converged, jax.core.Tracer):
-        jax.debug.callback(_lobpcg_failed, converged, iterations)
+        jax.debug.callback(_lobpcg_failed, converged, iterations, finite)
     else:
-        _lobpcg_failed(converged, iterations)
+        _lobpcg_failed(converged, iterations, finite)
     return vals, _fix_signs(vecs)
 
 
@@ -234,6 +243,8 @@ def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs):
     per eigenvector with the right-hand side ``[g; 0]``, whatever ``dS`` and ``dM`` are.
     """
     vals, vecs, g_vecs = (np.asarray(a) for a in (vals, vecs, g_vecs))
+    if not _finite(s_diag, s_off, m_diag, m_off, vals, vecs, g_vecs):
+        return np.full_like(vecs, np.nan)
     out = np.zeros_like(vecs)
     wanted = np.flatnonzero(np.any(g_vecs != 0, axis=0))
     if wanted.size == 0:
@@ -433,6 +444,7 @@ def eigs(
     """
     points = _validate.kernel_points(points, rings)
     k = _validate.integer("k", k, 1, rings.n_points - 1)
+    lumped = _validate.flag("lumped", lumped)
     methods = ("auto", "dense", "sparse", "jax-dense", "jax-lobpcg")
     if method not in methods:
         raise ValueError(f"method must be one of {', '.join(map(repr, methods))}, got {method!r}")
@@ -458,4 +470,4 @@ def eigs(
             f"{rings.n_components} eigenvalues are zero (one constant per component)",
             stacklevel=2,
         )
-    return _eigs(k, bool(lumped), symmetrize, method, points, rings)
+    return _eigs(k, lumped, symmetrize, method, points, rings)

@@ -89,6 +89,27 @@ def host_normals(normals, shape: tuple[int, int]) -> np.ndarray:
     return arr
 
 
+def flag(name: str, value) -> bool:
+    """A boolean option: ``True`` or ``False`` (NumPy's too). Anything else is refused, since
+    a string such as ``"False"`` is truthy and would silently choose the other branch."""
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
+    return bool(value)
+
+
+def real(name: str, value):
+    """A real scalar argument: a Python or NumPy number, a 0-d array, or a traced scalar
+    (returned as is). Booleans, strings, complex numbers and sequences are refused."""
+    if isinstance(value, jax.core.Tracer):
+        if value.shape != () or not jnp.issubdtype(value.dtype, jnp.floating):
+            raise TypeError(f"{name} must be a real scalar, got {value.dtype}{value.shape}")
+        return value
+    arr = np.asarray(value) if isinstance(value, (numbers.Number, np.ndarray, jax.Array)) else None
+    if arr is None or arr.shape != () or arr.dtype.kind not in "fiu":
+        raise TypeError(f"{name} must be a real number, got {value!r} ({type(value).__name__})")
+    return float(arr)
+
+
 def integer(name: str, value, low: int, high: int) -> int:
     """An integer argument in ``[low, high]``."""
     if isinstance(value, bool) or not isinstance(value, numbers.Integral):
@@ -116,26 +137,42 @@ def kernel_points(points, rings):
             f"points must be float32 or float64 in the kernels, got {points.dtype}; cast it, "
             "e.g. points.astype(np.float64)"
         )
+    from ._rings import Rings  # here: _rings imports this module
+
+    if not isinstance(rings, Rings):
+        raise TypeError(
+            f"rings must be the Rings of lmm_jax.build_rings(points), got {type(rings).__name__}"
+        )
     expected = (rings.n_points, rings.dim)
     if tuple(points.shape) != expected:
         raise ValueError(
             f"points has shape {tuple(points.shape)} but rings were built for a cloud of shape "
             f"{expected}; rebuild them with lmm_jax.build_rings(points)"
         )
-    if isinstance(points, np.ndarray):  # on the host: no device kernel to compile
-        finite = bool(np.isfinite(points).all())
-    elif isinstance(points, jax.core.Tracer):  # cannot be inspected
-        finite = True
-    else:
-        finite = bool(jnp.isfinite(points).all())
-    if not finite:
-        bad = ~np.isfinite(np.asarray(points)).all(axis=1)
+    bad = _not_finite(points)
+    if bad is not None:
         raise ValueError(
             f"points contains NaN or infinite coordinates (rows {_first_bad(bad)}); "
             "the operators need finite coordinates"
         )
     # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
     return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)
+
+
+def _not_finite(a) -> np.ndarray | None:
+    """The rows of a concrete array ``a`` with a NaN or infinite entry, ``None`` if there are
+    none or ``a`` is traced (whose values cannot be inspected)."""
+    if isinstance(a, jax.core.Tracer):
+        return None
+    if isinstance(a, np.ndarray):  # on the host: no device kernel to compile
+        finite = np.isfinite(a).all()
+    else:
+        finite = jnp.isfinite(a).all()
+        if isinstance(finite, jax.core.Tracer):  # a constant of a function being traced
+            return None
+    if bool(finite):
+        return None
+    return ~np.isfinite(np.asarray(a)).reshape(a.shape[0], -1).all(axis=1)
 
 
 def native(a):
@@ -153,5 +190,11 @@ def point_field(name: str, values, n_points: int, dtype):
     if values.ndim == 0 or values.shape[0] != n_points:
         raise ValueError(
             f"{name} must have one value per point, shape ({n_points}, ...), got {values.shape}"
+        )
+    bad = _not_finite(native(values))
+    if bad is not None:
+        raise ValueError(
+            f"{name} contains NaN or infinite values at {np.count_nonzero(bad)} points "
+            f"(first: {_first_bad(bad)}); give every point a finite value"
         )
     return jnp.asarray(values, dtype=jnp.result_type(dtype, jnp.float32))

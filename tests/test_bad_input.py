@@ -128,6 +128,57 @@ def test_rings_used_with_a_different_cloud(cloud):
         lmm.area(np.concatenate([cloud, np.zeros((300, 1))], axis=1), rings)
 
 
+def test_rings_of_the_wrong_type(cloud):
+    for rings in (None, {}, cloud):
+        for fun in (lmm.area, lmm.volume, lmm.mass_matrix, lmm.triangle_geometry):
+            with pytest.raises(TypeError, match="rings must be the Rings of lmm_jax.build_rings"):
+                fun(cloud, rings)
+
+
+def test_options_must_be_booleans(cloud):
+    """A truthy string such as "False" silently chose the lumped matrix (or the other branch
+    of each flag)."""
+    rings = lmm.build_rings(cloud)
+    z = cloud[:, 2]
+    calls = {
+        "lumped": [
+            lambda v: lmm.mass_matrix(cloud, rings, lumped=v),
+            lambda v: lmm.integrate(cloud, rings, z, lumped=v),
+            lambda v: lmm.eigs(cloud, rings, 3, lumped=v),
+        ],
+        "normalized": [lambda v: lmm.laplacian(cloud, rings, z, normalized=v)],
+        "allow_open": [lambda v: lmm.volume(cloud, rings, allow_open=v)],
+        "separate_gaps": [lambda v: lmm.build_rings(cloud, separate_gaps=v)],
+        "verbose": [lambda v: lmm.build_rings(cloud, verbose=v)],
+    }
+    for name, funs in calls.items():
+        for fun in funs:
+            for value in ("False", "no", 2, None):
+                with pytest.raises(TypeError, match=f"{name} must be True or False"):
+                    fun(value)
+            fun(np.True_)  # NumPy's booleans are booleans
+
+
+def test_pad_widths_bounded(cloud):
+    rings = lmm.build_rings(cloud)
+    t, j = rings.triangles.shape[1], rings.neighbors.shape[1]
+    with pytest.raises(ValueError, match=r"triangles must be in \[\d+, 299\]"):
+        rings.pad(10**12, j)  # asked for petabytes
+    with pytest.raises(ValueError, match=r"neighbors must be in"):
+        rings.pad(t, 300)
+    assert rings.pad(299, 299).triangles.shape == (300, 299, 3)
+
+
+def test_geodesic_path_argument_types(cloud):
+    rings = lmm.build_rings(cloud)
+    d = lmm.distance(cloud, rings, 0)
+    for start in ("x", [1j, 0, 0]):
+        with pytest.raises(TypeError, match="start must be a point index or a point"):
+            lmm.geodesic_path(cloud, rings, d, start)
+    with pytest.raises(TypeError, match="distance must be real"):
+        lmm.geodesic_path(cloud, rings, d.astype(complex), 5)
+
+
 def test_kernels_take_float32_or_float64(cloud):
     """Byte order is only storage (big-endian arrays come from files): same area. Other
     float types are refused by name, not computed in float16 or passed to JAX as long double."""

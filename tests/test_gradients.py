@@ -110,6 +110,28 @@ def test_padding_slots_have_zero_gradient(ellipsoid):
     assert np.all(area[~mask] == 0.0)
 
 
+def test_fields_differentiated_under_jit_with_the_points_closed_over(ellipsoid):
+    """An inverse problem in the data: the points are constants of the traced function. The
+    finiteness check of the points (a device reduction of a concrete array) was staged into
+    the trace and its bool() raised TracerBoolConversionError."""
+    points, rings = ellipsoid
+    p = jnp.asarray(points)
+    losses = {
+        "integrate": lambda f: lmm.integrate(p, rings, f, f),
+        "laplacian": lambda f: jnp.sum(lmm.laplacian(p, rings, f) ** 2),
+        "gradient": lambda f: jnp.sum(lmm.gradient(p, rings, f) ** 2),
+        "poisson": lambda f: jnp.sum(lmm.poisson(p, rings, f) ** 2),
+        "heat": lambda f: jnp.sum(lmm.heat(p, rings, f, 0.1) ** 2),
+        "mass @ f": lambda f: f @ (lmm.mass_matrix(p, rings) @ f),
+    }
+    f = p[:, 0] + p[:, 1] ** 2
+    for name, loss in losses.items():
+        eager = np.asarray(jax.grad(loss)(f))
+        traced = jax.jit(jax.grad(loss))(f)
+        # Within the CG tolerance (1e-10) where a solve is involved, to rounding otherwise.
+        np.testing.assert_allclose(traced, eager, atol=1e-8 * np.abs(eager).max(), err_msg=name)
+
+
 @pytest.mark.parametrize(
     "name",
     [

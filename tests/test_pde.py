@@ -32,6 +32,63 @@ def test_heat_spherical_harmonic(sphere):
     assert float(lmm.integrate(points, rings, u)) == pytest.approx(0.0, abs=1e-9)
 
 
+def test_heat_tends_to_the_mean(ellipsoid):
+    # A long time gives the M-weighted mean of u0 (which the flow keeps). Before the mean was
+    # split off, (M + dt S) lost M in rounding: t = 1e16 gave a constant 0.41 for a mean of
+    # 0, t = 1e100 -16.6 (outside the data's range) and t = 1e200 NaN.
+    points, rings = ellipsoid
+    u0 = points[:, 0] + 0.3 * points[:, 1] ** 2
+    m = lmm.mass_matrix(points, rings)
+    mean = float(jnp.dot(m @ jnp.ones(len(points)), u0) / m.sum())
+    spread = float(np.ptp(u0))
+    previous = np.inf
+    for t in (1.0, 10.0, 1e3, 1e16, 1e100, 1e300):
+        u = np.asarray(lmm.heat(points, rings, u0, t))
+        assert np.isfinite(u).all(), t
+        off = np.abs(u - mean).max()
+        assert off <= previous * (1 + 1e-9) and off < 1.01 * spread, t
+        previous = off
+    assert previous < 1e-12 * spread
+    # t = 10 with one step is (M + 10 S)^(-1) M u0: the mean plus a rest that S's smallest
+    # nonzero eigenvalue (about 2 on this ellipsoid) shrinks by a factor of 20 or more.
+    u10 = np.asarray(lmm.heat(points, rings, u0, 10.0))
+    assert np.abs(u10 - mean).max() < 0.1 * np.abs(u0 - mean).max()
+
+
+def test_nan_data_give_nan_not_a_finite_answer(ellipsoid):
+    # Concrete NaN are refused on entry; traced ones (inside jit) must come out NaN. CG
+    # stops at once on a NaN residual and returned its start: zeros for Poisson.
+    points, rings = ellipsoid
+    f = np.array(points[:, 0])
+    f[5] = np.nan
+    for call in (
+        lambda: lmm.poisson(points, rings, f),
+        lambda: lmm.heat(points, rings, f, 0.1),
+        lambda: lmm.integrate(points, rings, f),
+        lambda: lmm.laplacian(points, rings, f),
+        lambda: lmm.gradient(points, rings, f),
+    ):
+        with pytest.raises(ValueError, match=r"contains NaN or infinite values .*first: 5"):
+            call()
+    bad = np.array(points)
+    bad[7, 1] = np.nan
+    z = points[:, 2]
+    traced = {
+        "poisson": jax.jit(lambda p: lmm.poisson(p, rings, z)),
+        "heat": jax.jit(lambda p: lmm.heat(p, rings, z, 0.1)),
+        "area": jax.jit(lambda p: lmm.area(p, rings)),
+        "mass": jax.jit(lambda p: lmm.mass_matrix(p, rings).sum()),
+        "eigs": jax.jit(lambda p: lmm.eigs(p, rings, 4)[0]),
+        "eigs jax-dense": jax.jit(lambda p: lmm.eigs(p, rings, 4, method="jax-dense")[0]),
+        "eigs sparse": jax.jit(lambda p: lmm.eigs(p, rings, 4, method="sparse")[0]),
+    }
+    for name, fn in traced.items():
+        assert np.isfinite(np.asarray(fn(points))).all(), name
+        assert np.isnan(np.asarray(fn(bad))).any(), name
+    poisson_f = jax.jit(lambda g: lmm.poisson(points, rings, g))
+    assert np.isnan(np.asarray(poisson_f(f))).all()
+
+
 @pytest.mark.parametrize("which", ["poisson_points", "poisson_f", "heat_points", "heat_t"])
 def test_gradients(ellipsoid, rng, which):
     points, rings = ellipsoid
@@ -62,3 +119,18 @@ def test_bad_arguments(ellipsoid):
         lmm.heat(points, rings, points[:, 0], 0.1, steps=2.0)
     with pytest.raises(ValueError, match="tol"):
         lmm.poisson(points, rings, points[:, 0], tol=0.0)
+    for t, error in ((np.inf, ValueError), (-1.0, ValueError), ("0.1", TypeError)):
+        with pytest.raises(error, match="t must be"):
+            lmm.heat(points, rings, points[:, 0], t)
+    for t in (True, None, 1j, [0.1]):
+        with pytest.raises(TypeError, match="t must be a real number"):
+            lmm.heat(points, rings, points[:, 0], t)
+    with pytest.raises(TypeError, match="tol must be a real number"):
+        lmm.poisson(points, rings, points[:, 0], tol="1e-6")
+    # A truthy string would silently pick the lumped matrix.
+    for call in (
+        lambda: lmm.poisson(points, rings, points[:, 0], lumped="False"),
+        lambda: lmm.heat(points, rings, points[:, 0], 0.1, lumped=1),
+    ):
+        with pytest.raises(TypeError, match="lumped must be True or False"):
+            call()

@@ -5,7 +5,7 @@ Results go to stdout; progress lines (with timings) and warnings go to stderr, s
 be piped. Bad input (a missing or unreadable file, an unknown format, an option out of range,
 anything the library rejects with ``ValueError``/``TypeError``) prints ``lmm-jax: error: ...``
 and exits with status 2; a computation that fails (``RuntimeError``, e.g. an eigensolver that
-did not converge) exits with 1.
+did not converge) exits with 1; a closed pipe on stdout (``| head``) ends it quietly with 141.
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import math
+import os
 import sys
 import time
 import warnings
@@ -89,6 +90,10 @@ def _check_out(path: str | None, allowed: tuple[str, ...], option: str) -> None:
     parent = Path(path).parent
     if not parent.is_dir():
         raise FileNotFoundError(f"{option} {path}: directory {parent} does not exist")
+    if Path(path).is_dir():
+        raise IsADirectoryError(f"{option} {path}: is a directory; name a file in it")
+    if not os.access(parent, os.W_OK):
+        raise PermissionError(f"{option} {path}: directory {parent} is not writable")
 
 
 def _check_plot(path: str | None) -> None:
@@ -219,28 +224,41 @@ def _load(
         table = read_points(args.file)
         step["note"] = f"{table.shape[0]} points in R^{table.shape[1]}"
 
-    def columns(option: str, chosen: list[int] | None) -> np.ndarray:
-        if chosen is None:
-            return table
-        bad = [c for c in chosen if not -table.shape[1] <= c < table.shape[1]]
-        if bad:
-            raise ValueError(
-                f"{option} {bad[0]} is out of range: {args.file} has {table.shape[1]} columns"
-            )
-        return table[:, chosen]
+    width = table.shape[1]
 
-    points = np.ascontiguousarray(columns("--columns", args.columns), dtype=_dtype(args))
-    normals = None if args.normals is None else columns("--normals", args.normals)
+    def columns(option: str, chosen: list[int]) -> list[int]:
+        bad = [c for c in chosen if not -width <= c < width]
+        if bad:
+            raise ValueError(f"{option} {bad[0]} is out of range: {args.file} has {width} columns")
+        chosen = [c % width for c in chosen]
+        twice = sorted({c for c in chosen if chosen.count(c) > 1})
+        if twice:
+            raise ValueError(f"{option} names column {twice[0]} twice")
+        return chosen
+
+    normal_cols = None if args.normals is None else columns("--normals", args.normals)
+    if args.columns is not None:
+        coord_cols = columns("--columns", args.columns)
+        shared = sorted(set(coord_cols) & set(normal_cols or []))
+        if shared:
+            raise ValueError(f"--columns and --normals both name column {shared[0]}")
+    else:  # all columns, less those of the normals
+        coord_cols = [c for c in range(width) if c not in (normal_cols or [])]
+    points = np.ascontiguousarray(table[:, coord_cols], dtype=_dtype(args))
+    normals = None if normal_cols is None else table[:, normal_cols]
     if check is not None:
         check(points.shape[0])
     return points, _build(points, args, progress, normals)
 
 
-def _check_count(count: int, n_pts: int) -> None:
-    if not 1 <= count <= n_pts - 1:
+def _check_count(count: int, n_pts: int, method: str = "auto") -> None:
+    high = n_pts - 2 if method == "sparse" else n_pts - 1  # ARPACK needs k < N - 1
+    if not 1 <= count <= high:
+        bound = "N - 2" if method == "sparse" else "N - 1"
         raise ValueError(
-            f"-k {count} is out of range: the number of eigenpairs must be in [1, N - 1] = "
-            f"[1, {n_pts - 1}] for this cloud of N = {n_pts} points"
+            f"-k {count} is out of range: the number of eigenpairs must be in [1, {bound}] = "
+            f"[1, {high}] for this cloud of N = {n_pts} points"
+            + (" with --method sparse" if method == "sparse" else "")
         )
 
 
@@ -280,14 +298,17 @@ def _demo(args: argparse.Namespace, progress: _Progress) -> int:
     rings = _build(points, args, progress)
     exact_a, exact_v = 4 * np.pi, 4 * np.pi / 3
     with progress.step("area and volume"):
-        rows = [
-            ("area", float(lmm.area(points, rings)), exact_a),
-            ("volume", float(lmm.volume(points, rings)), exact_v),
-            ("volume, eq. 20", float(lmm.volume(points, rings, method="pca")), exact_v),
-        ]
+        rows = [("area", float(lmm.area(points, rings)), exact_a)]
+        if rings.closed:  # with a small --neighbors some rings may stay open
+            rows += [
+                ("volume", float(lmm.volume(points, rings)), exact_v),
+                ("volume, eq. 20", float(lmm.volume(points, rings, method="pca")), exact_v),
+            ]
     print(f"points          {points.shape[0]} in R^{points.shape[1]}")
     for name, value, exact in rows:
         print(f"{name:15s} {value:.6f}  exact {exact:.6f}  error {abs(value / exact - 1):.3%}")
+    if not rings.closed:
+        _row("volume", f"not computed: {rings.n_boundary} rings are open (raise --neighbors)")
     stats = rings.stats()
     print("rings           " + ", ".join(f"{k}={v:.4g}" for k, v in stats.items()))
     values, vectors = _eigs(points, rings, 16, progress)
@@ -380,7 +401,9 @@ def _info(args: argparse.Namespace, progress: _Progress) -> int:
 def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
     _check_out(args.out, (".npz", ".csv"), "--out")
     _check_plot(args.plot)
-    points, rings = _load(args, progress, lambda n_pts: _check_count(args.count, n_pts))
+    points, rings = _load(
+        args, progress, lambda n_pts: _check_count(args.count, n_pts, args.method)
+    )
     values, vectors = _eigs(
         points,
         rings,
@@ -485,6 +508,8 @@ def _integer(low: int, what: str, rule: str):
 
 
 _positive_int = _integer(1, "a positive integer", "must be a positive integer")
+# nu = 1 gives the 12 vertices of the icosahedron: too few for the demo's 16 eigenpairs.
+_subdivision = _integer(2, "an integer", "must be at least 2 (nu = 1 gives 12 points)")
 _index = _integer(0, "a point index", "point indices start at 0")
 
 
@@ -505,6 +530,13 @@ _FORMATS_HELP = (
 )
 
 
+class _Parser(argparse.ArgumentParser):
+    """argparse, with its errors on one line like the others (it prints the usage first)."""
+
+    def error(self, message: str):
+        self.exit(2, f"lmm-jax: error: {message} (see '{self.prog} --help')\n")
+
+
 class _Formatter(argparse.HelpFormatter):
     """Wraps descriptions like argparse does, but keeps their paragraphs (blank lines)."""
 
@@ -516,7 +548,7 @@ class _Formatter(argparse.HelpFormatter):
 
 def _parser() -> argparse.ArgumentParser:
     formatter = _Formatter
-    parser = argparse.ArgumentParser(
+    parser = _Parser(
         prog="lmm-jax",
         description="The local mesh method (Lai, Liang, Zhao) on point clouds, in JAX: "
         "area, volume, Laplace-Beltrami spectra and geodesic distances of a raw point cloud.",
@@ -562,7 +594,8 @@ def _parser() -> argparse.ArgumentParser:
         default=None,
         metavar="I,J,...",
         help="use only these columns of the file as coordinates (0-based), e.g. 0,1,2 for an "
-        ".xyz file that also holds normals or colours; default: all columns",
+        ".xyz file that also holds normals or colours; default: all columns, less those of "
+        "--normals",
     )
     from_file.add_argument(
         "--normals",
@@ -589,7 +622,7 @@ def _parser() -> argparse.ArgumentParser:
     )
     demo.add_argument(
         "--nu",
-        type=_positive_int,
+        type=_subdivision,
         default=10,
         help="geodesic sphere subdivision: 10 nu^2 + 2 points (default 10: 1002 points)",
     )
@@ -736,6 +769,12 @@ def main(argv: list[str] | None = None) -> int:
         with warnings.catch_warnings():  # restores warnings.showwarning on exit
             warnings.showwarning = show_warning
             return run(args, progress)
+    except BrokenPipeError:
+        # The reader of stdout went away (e.g. `| head`): stop quietly, as cat or ls do. The
+        # interpreter would report the same error again when it flushes stdout at exit.
+        with contextlib.suppress(OSError, ValueError):  # no file descriptor (in-process)
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141  # 128 + SIGPIPE
     except (ValueError, TypeError, OSError, ImportError) as err:
         # Bad input: the message names the file or option and the fix; no traceback.
         progress.end_line()

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import functools
 import re
+import subprocess
 import sys
 import zipfile
 from pathlib import Path
@@ -207,6 +208,9 @@ def test_info_with_normals_from_the_file(sphere, tmp_path, capsys):
     assert value(out, "area") == pytest.approx(area, rel=1e-3)
     # A sphere has no far face.
     assert "facing=0, ray_parity=0, neighbor_frame=0 (points with each flag)" in out
+    # Without --columns, the coordinates are the columns that are not normals.
+    assert main(["info", str(tmp_path / "oriented.xyz"), "--normals", "3,4,5", "-q"]) == 0
+    assert value(capsys.readouterr().out, "area") == pytest.approx(expected, rel=1e-9)
     for normals, message in (("3,4,9", "--normals 9 is out of range"), ("3,4", "shape")):
         code, out, err = run(
             capsys, "info", tmp_path / "oriented.xyz", "--columns", "0,1,2", "--normals", normals
@@ -496,6 +500,7 @@ def test_optional_dependencies_missing(sphere, tmp_path, capsys, monkeypatch):
 
 
 def test_bad_options_exit_2(npy, tmp_path, capsys):
+    (tmp_path / "dir.npz").mkdir()
     cases = [
         (["info", npy, "--neighbors", 400], "--neighbors 400 is out of range", "[3, 361]"),
         (["info", npy, "--neighbors", 2], "--neighbors 2 is out of range", "[3, 361]"),
@@ -512,6 +517,12 @@ def test_bad_options_exit_2(npy, tmp_path, capsys):
         (["distance", npy], "required", "--source"),
         (["distance", npy, "--source", 0, "--method", "magic"], "method", "'magic'"),
         (["distance", npy, "--source", 0, "--out", tmp_path / "d.npy"], "'.npy'", ".csv"),
+        (["info", npy, "--columns", "0,0,1"], "--columns names column 0 twice"),
+        (["info", npy, "--columns", "0,1,-3"], "--columns names column 0 twice"),
+        (["info", npy, "--columns", "0,1", "--normals", "1,2,0"], "both name column 0"),
+        (["spectrum", npy, "--method", "sparse", "-k", 361], "-k 361", "with --method sparse"),
+        (["spectrum", npy, "--out", tmp_path / "dir.npz"], "is a directory", "--out"),
+        (["demo", "--nu", 1], "argument --nu", "at least 2"),
         (["info"], "required", "FILE"),
         (["transmogrify"], "invalid choice", "transmogrify"),
         ([], "required", "COMMAND"),
@@ -521,6 +532,27 @@ def test_bad_options_exit_2(npy, tmp_path, capsys):
         assert code == 2, args
         assert all(w in err for w in words), (args, err)
         assert "Traceback" not in err
+        assert err.count("error:") == 1 and "usage:" not in err, err  # argparse's too
     # Options that cannot work are refused before the (long) solve, and nothing is written.
     assert "solving" not in run(capsys, "spectrum", npy, "--out", tmp_path / "s.txt")[2]
     assert not (tmp_path / "s.txt").exists()
+
+
+def test_demo_with_open_rings(capsys):
+    # Three neighbours leave rings open: the volume is not computed, the rest still runs.
+    code, out, err = run(capsys, "demo", "--nu", 4, "--neighbors", 3, "-q")
+    assert code == 0, err
+    assert re.search(r"^volume +not computed: \d+ rings are open", out, re.MULTILINE), out
+    assert "eigenvalues" in out and "distance" in out
+
+
+def test_closed_stdout_ends_quietly(npy):
+    """``lmm-jax info FILE | head -1``: the reader goes away; no error, no traceback."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "lmm_jax._cli", "info", str(npy), "-q"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
+    proc.stdout.close()  # every write to stdout now fails with EPIPE
+    err = proc.stderr.read().decode()
+    assert proc.wait(timeout=120) == 141 and err == "", err

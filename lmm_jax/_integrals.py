@@ -83,7 +83,8 @@ def pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
 
     Returns:
         ``(N, 3)`` unit vectors in the dtype of ``points``. Differentiable in ``points`` where
-        the two smallest covariance eigenvalues are distinct (the sign is held fixed).
+        the smallest covariance eigenvalue is simple (the sign is held fixed); where it is
+        repeated, the derivative's part along the repeated pair is zero.
 
     Raises:
         ValueError: the cloud is not in R^3.
@@ -93,14 +94,37 @@ def pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
     return _pca_normals(_validate.kernel_points(points, rings), rings)
 
 
+@jax.custom_jvp
+def _smallest_eigenvector(cov: jax.Array) -> jax.Array:
+    """The unit eigenvector of the smallest eigenvalue of symmetric ``(..., 3, 3)`` ``cov``."""
+    return jnp.linalg.eigh(cov)[1][..., 0]
+
+
+@_smallest_eigenvector.defjvp
+def _smallest_eigenvector_jvp(primals, tangents):
+    # First-order perturbation, dv_0 = sum_{j > 0} v_j (v_j^T dC v_0) / (lambda_0 - lambda_j):
+    # only the gaps to the smallest eigenvalue appear. eigh's own derivative divides by every
+    # gap, so a neighbourhood whose two larger eigenvalues coincide (any symmetric one: 54 of
+    # the 92 points of icosphere(3)) gave a NaN gradient although its normal is well defined.
+    # Where the smallest eigenvalue itself is repeated the normal has no derivative; the gap's
+    # term is then zero (finite, like the other degenerate cases).
+    (cov,), (dcov,) = primals, tangents
+    vals, vecs = jnp.linalg.eigh(cov)
+    v0, rest = vecs[..., 0], vecs[..., 1:]
+    dcov = 0.5 * (dcov + jnp.swapaxes(dcov, -1, -2))
+    proj = jnp.einsum("...ij,...ik,...k->...j", rest, dcov, v0)  # v_j^T dC v_0, j = 1, 2
+    gap = vals[..., :1] - vals[..., 1:]
+    coef = jnp.where(gap != 0, proj / jnp.where(gap != 0, gap, 1.0), 0.0)
+    return v0, jnp.einsum("...ij,...j->...i", rest, coef)
+
+
 @jax.jit
 def _pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
     rings = unfolded(rings)
     nb = points[rings.knn]
     centred = nb - jnp.mean(nb, axis=1, keepdims=True)
     cov = jnp.einsum("nki,nkj->nij", centred, centred)
-    _, vecs = jnp.linalg.eigh(cov)
-    normal = vecs[:, :, 0]
+    normal = _smallest_eigenvector(cov)
     q = _parts(jax.lax.stop_gradient(points), rings)
     ring_normal = jnp.stack(
         [jnp.sum(jnp.where(q.valid, c, 0.0), axis=1) for c in _cross(q.e1, q.e2)], -1

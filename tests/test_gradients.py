@@ -39,6 +39,20 @@ def test_jvp_matches_central_differences(ellipsoid, rng, name):
     _check_directional(funs[name], points, rng)
 
 
+def test_pca_gradients_on_symmetric_neighbourhoods(rng):
+    """On a geodesic sphere most PCA neighbourhoods are symmetric: their covariance's two
+    larger eigenvalues coincide. eigh's derivative divides by that zero gap: the gradient of
+    volume(method="pca") was NaN at 54 of the 92 points of icosphere(3), though each normal
+    (the smallest eigenvalue's vector) is well defined."""
+    points = lmm.icosphere(3)
+    rings = lmm.build_rings(points)
+    g = jax.grad(lambda p: lmm.volume(p, rings, method="pca"))(jnp.asarray(points))
+    assert np.isfinite(np.asarray(g)).all()
+    _check_directional(lambda p: lmm.volume(p, rings, method="pca"), points, rng)
+    w = jnp.asarray(rng.standard_normal(points.shape))
+    _check_directional(lambda p: jnp.sum(lmm.pca_normals(p, rings) * w), points, rng)
+
+
 def test_grad_agrees_with_jvp_and_is_jittable(ellipsoid, rng):
     points, rings = ellipsoid
     x = jnp.asarray(points)

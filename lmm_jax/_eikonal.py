@@ -27,7 +27,7 @@ upwind weights. The vector-Jacobian product solves ``(I - A)^T lam = g`` (a Neum
 terminates along the upwind chains: ``A`` is nilpotent up to ties, by causality) and pulls
 ``lam`` back through ``B``: implicit differentiation of the converged equations, never unrolling
 the solver. Every quantity is finite: the sources are constants (zero), square roots are guarded
-("double where"), and the only norms are of edges between distinct points.
+("double where"), and a length between two points that coincide has a zero derivative.
 """
 
 from __future__ import annotations
@@ -66,6 +66,12 @@ def _safe_sqrt(x, ok):
     return jnp.where(ok, jnp.sqrt(jnp.where(ok, x, 1.0)), 0.0)
 
 
+def _length(squared):
+    """A length from its square, 0 with a zero derivative where it is 0: two coinciding
+    points (the norm has no derivative there; an unguarded sqrt gave NaN gradients)."""
+    return _safe_sqrt(squared, squared > 0)
+
+
 def _edges(points: jax.Array, rings: Rings) -> _Edges:
     tri = rings.triangles
     xi, xj, xk = (points[tri[..., c]] for c in range(3))
@@ -88,7 +94,7 @@ def _planar(dj, dk, a, h, length):
     root = _safe_sqrt(1 - c * c, inner)
     t = jnp.clip((a - c * h / jnp.where(inner, root, 1.0)) / length, 0.0, 1.0)
     t = jnp.where(inner, t, jnp.where(c > 0, 0.0, 1.0))
-    return dj + t * (dk - dj) + _safe_sqrt((a - t * length) ** 2 + h * h, True)
+    return dj + t * (dk - dj) + _length((a - t * length) ** 2 + h * h)
 
 
 def _circular(dj, dk, a, h, length):
@@ -102,7 +108,9 @@ def _circular(dj, dk, a, h, length):
     sy = _safe_sqrt(sy2, meet)
     cross = sx + (a - sx) * sy / jnp.where(meet, sy + h, 1.0)
     upwind = meet & (cross >= 0) & (cross <= length)
-    return jnp.where(upwind, _safe_sqrt((a - sx) ** 2 + (h + sy) ** 2, upwind), jnp.inf)
+    return jnp.where(
+        upwind, _length(jnp.where(upwind, (a - sx) ** 2 + (h + sy) ** 2, 1.0)), jnp.inf
+    )
 
 
 _SCHEMES = {"circular": _circular, "planar": _planar}
@@ -121,8 +129,8 @@ def _updates(g: _Edges, values: jax.Array, rows, scheme: str, known=None) -> jax
     length_safe = jnp.where(g.valid[rows], length, 1.0)
     tri = _SCHEMES[scheme](jnp.where(both, dj, 0.0), jnp.where(both, dk, 1.0), a, h, length_safe)
     # The edge updates: the front passes a vertex (and the only update when one is unknown).
-    edge_j = jnp.where(fj, dj, 0.0) + _safe_sqrt(a * a + h * h, True)
-    edge_k = jnp.where(fk, dk, 0.0) + _safe_sqrt((a - length) ** 2 + h * h, True)
+    edge_j = jnp.where(fj, dj, 0.0) + _length(a * a + h * h)
+    edge_k = jnp.where(fk, dk, 0.0) + _length((a - length) ** 2 + h * h)
     # Causality: a triangle update is never below the values it comes from (it can be at an
     # obtuse angle at i). Clamping keeps the scheme monotone and makes it causal, so the
     # solution is unique and fast marching is exact; on i.i.d. random spheres it also halves
@@ -276,7 +284,7 @@ def _seeds(points, rings: Rings, marked, targets):
     pairs = jnp.concatenate([nearest[:, None], ring], axis=1).reshape(-1)
     # The minimum over all targets, so a point listed twice gets one value.
     gap = points[pairs][:, None, :] - targets[None]
-    value = jnp.min(_safe_sqrt(jnp.sum(gap * gap, axis=-1), True), axis=1)
+    value = jnp.min(_length(jnp.sum(gap * gap, axis=-1)), axis=1)
     fixed = jnp.zeros(points.shape[0], bool).at[pairs].set(True)
     return fixed, jnp.zeros(points.shape[0], points.dtype).at[pairs].set(value)
 

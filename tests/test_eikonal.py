@@ -212,6 +212,21 @@ def test_gradient_is_finite_everywhere_including_sources(ellipsoid):
     assert np.all(np.asarray(at_source) == 0)
 
 
+def test_gradient_is_finite_where_points_coincide(ellipsoid):
+    """A point moved onto a ring neighbour (zero-length edges), and a source point placed on
+    a cloud point: the norm of a zero vector has no derivative, and an unguarded square root
+    gave NaN gradients at the points involved (all three methods)."""
+    points, rings = ellipsoid
+    i, j = np.asarray(rings.triangles)[5, 0, :2]
+    moved = jnp.asarray(points).at[i].set(points[j])
+    for method in lmm.DISTANCE_METHODS:
+        d = lmm.distance(moved, rings, 0, method=method)
+        g = jax.grad(lambda p, m=method: jnp.sum(lmm.distance(p, rings, 0, method=m)))(moved)
+        assert np.isfinite(np.asarray(d)).all() and np.isfinite(np.asarray(g)).all(), method
+    on_point = jax.grad(lambda p: jnp.sum(lmm.distance(p, rings, points[3])))(jnp.asarray(points))
+    assert np.isfinite(np.asarray(on_point)).all()
+
+
 # --- invariance ---------------------------------------------------------------------------
 
 

@@ -31,6 +31,31 @@ def _cg(operator, rhs, x0, tol, maxiter):
     return jnp.where(ok, x, jnp.nan)
 
 
+def _gauge(s, m, like):
+    """The ``M``-mean ``u -> (1^T M u) / (1^T M 1)`` and the term ``P`` that both solvers add
+    to ``S`` to make it definite: ``P x = sigma (w (w . x) / (w . w) + [isolated] x)``, where
+    ``w = M 1``, ``sigma`` is the mean diagonal of ``S``, and the isolated points have zero
+    rows in ``S`` and ``M`` (every triangle at them degenerate: a ring collapsed onto its
+    centre), which left the system singular and its adjoint solve (the gradient) NaN. The
+    solutions have zero ``M``-mean and are zero at isolated points, so ``P`` vanishes on them
+    and changes nothing else. Of the scale of ``S`` whatever the coordinates' (the mass
+    scales with their square): ``w w^T / (1^T M 1)`` made Poisson ill-conditioned from
+    coordinates of 1e17 on (|u| 45 times too large at 1e17, NaN from 1e20)."""
+    w = m @ jnp.ones_like(like)
+    total, ww = jnp.sum(w), jnp.dot(w, w)
+    sigma = jnp.mean(s.diagonal)
+    sigma = jnp.where(sigma > 0, sigma, 1.0)  # all points identical: S = 0
+    isolated = (m.diagonal == 0) & ~jnp.any(s.offdiag != 0, axis=1)
+
+    def mean(u):
+        return jnp.dot(w, u) / jnp.where(total > 0, total, 1.0)
+
+    def gauge(x):
+        return sigma * (w * (jnp.dot(w, x) / jnp.where(ww > 0, ww, 1.0)) + isolated * x)
+
+    return w, mean, gauge
+
+
 def _check_solver(tol: float | None, maxiter: int | None, dtype) -> float:
     """Validate the CG settings; ``tol=None`` is 1e-10 in float64 and 1e-5 in float32."""
     if tol is None:
@@ -57,8 +82,10 @@ def poisson(
 
     The compatibility condition of the closed (or Neumann) problem is imposed by removing the
     mean of ``f`` (``f - (1^T M f) / (1^T M 1)``); the solution is the one with
-    ``1^T M u = 0``. The system ``(S + M 1 1^T M / (1^T M 1)) u = M f`` is solved, which is
-    positive definite for a connected cloud and has the same solution.
+    ``1^T M u = 0``. The system ``(S + sigma M 1 1^T M / |M 1|^2) u = M f`` is solved
+    (``sigma`` the mean diagonal of ``S``), which is positive definite for a connected cloud
+    and has the same solution. A point whose ring has no area (all its triangles degenerate)
+    is decoupled, and gets ``u = 0``.
 
     Args:
         points: ``(N, n)`` float.
@@ -91,12 +118,11 @@ def poisson(
 def _poisson(points, rings, f, lumped, symmetrize, tol, maxiter):
     s = stiffness_matrix(points, rings, symmetrize)
     m = mass_matrix(points, rings, lumped=lumped)
-    w = m @ jnp.ones_like(f)  # M 1
-    total = jnp.sum(w)
-    rhs = m @ f - w * (jnp.dot(w, f) / total)
+    w, mean, gauge = _gauge(s, m, f)
+    rhs = m @ f - w * mean(f)
 
     def operator(u):
-        return s @ u + w * (jnp.dot(w, u) / total)
+        return s @ u + gauge(u)
 
     return _cg(operator, rhs, jnp.zeros_like(rhs), tol, maxiter)
 
@@ -117,10 +143,11 @@ def heat(
 
     The flow keeps the mean ``c = (1^T M u0) / (1^T M 1)`` and takes the rest, ``v = u - c``
     (of zero ``M``-mean), to zero. Each step solves for ``v`` with ``(M + dt S)`` scaled by
-    ``1 / (1 + dt)`` and a rank-one term ``dt M 1 1^T M / (1^T M 1)`` added, which vanishes on
-    the solution: the operator then stays positive definite and of bounded scale however
-    large ``dt``, so a long time gives the mean (``M + dt S`` alone lost ``M`` in rounding
-    from ``dt`` ~ 1e16 on and gave constants off the mean, then NaN). Same solution otherwise.
+    ``1 / (1 + dt)`` and the term of :func:`poisson` added to ``S``, which vanishes on the
+    solution: the operator then stays positive definite and of bounded scale however large
+    ``dt``, so a long time gives the mean (``M + dt S`` alone lost ``M`` in rounding from
+    ``dt`` ~ 1e16 on and gave constants off the mean, then NaN). Same solution otherwise; a
+    point whose ring has no area is decoupled and takes the mean.
 
     Args:
         points: ``(N, n)`` float.
@@ -156,17 +183,16 @@ def heat(
 def _heat(points, rings, u0, t, steps, lumped, symmetrize, tol, maxiter):
     s = stiffness_matrix(points, rings, symmetrize)
     m = mass_matrix(points, rings, lumped=lumped)
-    w = m @ jnp.ones_like(u0)  # M 1
-    total = jnp.sum(w)
-    mean = jnp.dot(w, u0) / total
+    _, mean, gauge = _gauge(s, m, u0)
     dt = t / steps
     a, b = 1.0 / (1.0 + dt), dt / (1.0 + dt)  # (M + dt S) / (1 + dt) = a M + b S
 
     def operator(x):
-        return a * (m @ x) + b * (s @ x + w * (jnp.dot(w, x) / total))
+        return a * (m @ x) + b * (s @ x + gauge(x))
 
     def step(v, _):  # v_{n+1} = (M + dt S)^(-1) M v_n = a (a M + b S')^(-1) M v_n
         return a * _cg(operator, m @ v, v, tol, maxiter), None
 
-    v, _ = jax.lax.scan(step, u0 - mean, None, length=steps)
-    return mean + v
+    c = mean(u0)
+    v, _ = jax.lax.scan(step, u0 - c, None, length=steps)
+    return c + v

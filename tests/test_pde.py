@@ -55,6 +55,29 @@ def test_heat_tends_to_the_mean(ellipsoid):
     assert np.abs(u10 - mean).max() < 0.1 * np.abs(u0 - mean).max()
 
 
+def test_scale_covariance_and_collapsed_rings(ellipsoid):
+    """Poisson scales as length^2 (S is scale-free, M scales as length^2). Its rank-one term
+    was of M's scale: |u| came out 45 times too large at coordinates of 1e17, NaN at 1e20. A
+    ring collapsed onto its centre leaves zero rows in S and M: the values were finite but
+    every gradient entry NaN (the adjoint solve of a singular system)."""
+    points, rings = ellipsoid
+    f = np.cos(2 * points[:, 0]) + points[:, 2]
+    unit = np.asarray(lmm.poisson(points, rings, f))
+    for scale in (1e-8, 1e17, 1e30):
+        u = np.asarray(lmm.poisson(points * scale, rings, f)) / scale**2
+        np.testing.assert_allclose(u, unit, atol=1e-8 * np.abs(unit).max(), err_msg=str(scale))
+    i = 5
+    ring = np.asarray(rings.neighbors)[i][np.asarray(rings.neighbor_mask)[i]]
+    collapsed = jnp.asarray(points).at[ring].set(points[i])
+    for name, solve in {
+        "poisson": lambda p: lmm.poisson(p, rings, f),
+        "heat": lambda p: lmm.heat(p, rings, f, 0.01, steps=3),
+    }.items():
+        assert np.isfinite(np.asarray(solve(collapsed))).all(), name
+        g = jax.grad(lambda p, solve=solve: jnp.sum(solve(p) * f))(collapsed)
+        assert np.isfinite(np.asarray(g)).all(), name
+
+
 def test_nan_data_give_nan_not_a_finite_answer(ellipsoid):
     # Concrete NaN are refused on entry; traced ones (inside jit) must come out NaN. CG
     # stops at once on a NaN residual and returned its start: zeros for Poisson.

@@ -56,6 +56,13 @@ def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
     n = np.shape(s_diag)[0]
     if not _finite(s_diag, s_off, m_diag, m_off):
         return np.full(k, np.nan, dtype), np.full((n, k), np.nan, dtype)
+    dead = np.asarray(m_diag) <= 0
+    if dead.any():  # SciPy would fail on it: "B is not positive definite" / a singular LU
+        raise ValueError(
+            f"eigs: the mass matrix is singular: {np.count_nonzero(dead)} points have no ring "
+            f"area (first: {_validate._first_bad(dead)}), every triangle at them degenerate "
+            "(points moved onto each other); move them apart or rebuild the rings"
+        )
     s, m = _host_matrices(s_diag, s_off, m_diag, m_off, cols)
     if method == "dense":
         vals, vecs = scipy.linalg.eigh(s.toarray(), m.toarray(), subset_by_index=[0, k - 1])

@@ -236,6 +236,19 @@ def test_bad_k(ellipsoid):
         lmm.eigs(points, rings, 3, method="lobpcg")
 
 
+def test_collapsed_ring_is_named(ellipsoid):
+    """A ring moved onto its centre leaves a zero row in M: SciPy raised LinAlgError ("B is
+    not positive definite") or a singular factorization."""
+    points, rings = ellipsoid
+    ring = np.asarray(rings.neighbors)[5][np.asarray(rings.neighbor_mask)[5]]
+    collapsed = np.array(points)
+    collapsed[ring] = points[5]
+    for method in ("dense", "sparse"):
+        for lumped in (True, False):
+            with pytest.raises(ValueError, match=r"mass matrix is singular: \d+ points .*first: 5"):
+                lmm.eigs(collapsed, rings, 4, method=method, lumped=lumped)
+
+
 def test_disconnected_cloud_warns_and_has_one_zero_per_component():
     a = lmm.icosphere(5)
     points = np.concatenate([a, a + 4.0])

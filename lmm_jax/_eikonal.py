@@ -81,7 +81,10 @@ def _edges(points: jax.Array, rings: Rings) -> _Edges:
     length = _safe_sqrt(ee, valid)
     a = jnp.sum(v * e, axis=-1) / jnp.where(valid, length, 1.0)
     h2 = jnp.sum(v * v, axis=-1) - a * a
-    h = _safe_sqrt(h2, h2 > (jnp.finfo(points.dtype).eps * ee) ** 2)
+    # Heights below rounding (eps times the edge) are zero. The threshold was (eps * ee)^2,
+    # of length^4 against h2's length^2: from coordinates of 1e16 on every height counted as
+    # zero and the distances came out wrong by up to 90% (scale covariance broke).
+    h = _safe_sqrt(h2, h2 > jnp.finfo(points.dtype).eps ** 2 * ee)
     return _Edges(tri[..., 1], tri[..., 2], a, h, length, valid)
 
 

@@ -242,6 +242,11 @@ def test_rigid_motion_scale_order_and_dimension(ellipsoid, rng):
     np.testing.assert_allclose(np.asarray(d_perm), d[perm], atol=1e-12)
     high = lmm.embed(points, 7, seed=5)
     np.testing.assert_allclose(lmm.distance(high, lmm.build_rings(high), 3), d, atol=1e-10)
+    # Far from unit scale (a height threshold of the wrong dimension broke this from 1e16 on:
+    # every height counted as zero, distances up to 90% off).
+    for scale in (1e-30, 1e16, 1e30):
+        scaled = np.asarray(lmm.distance(points * scale, rings, 3)) / scale
+        np.testing.assert_allclose(scaled, d, rtol=1e-9, atol=1e-12, err_msg=str(scale))
 
 
 def test_float32(ellipsoid):

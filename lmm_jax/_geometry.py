@@ -54,17 +54,24 @@ class _Parts(NamedTuple):
 
     e1: tuple
     e2: tuple
+    # In float32, a power of two near the edge length of the first ring's first triangle, a
+    # constant of the derivatives (1 in float64). The metric below is that of e / scale
+    # (exactly the metric over scale^2), so that neither its products (length^4) nor the
+    # derivatives of their inverses (length^-6) leave float32's range: coordinates of 1e-6
+    # gave infinite gradients and of 1e20 NaN values (in float64 that happens from 1e-40
+    # and 1e155 only).
+    scale: jax.Array | float
     g11: jax.Array
     g12: jax.Array
     g22: jax.Array
-    root: jax.Array  # sqrt(det g) = twice the area; 0 where not valid
+    root: jax.Array  # sqrt(det g) = twice the area / scale^2; 0 where not valid
     inv_det: jax.Array
     inv_root: jax.Array
     valid: jax.Array
 
     @property
     def area(self) -> jax.Array:
-        return 0.5 * self.root
+        return 0.5 * self.root * self.scale * self.scale
 
     def area_inverse_metric(self) -> tuple[jax.Array, jax.Array, jax.Array]:
         """The area times ``(g^11, g^12, g^22)`` (eq. 4): ``(g22, -g12, g11) / (2 sqrt(det))``,
@@ -84,9 +91,20 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
     j, k = rings.triangles[..., 1], rings.triangles[..., 2]
     e1 = tuple(c[j] - c[:, None] for c in cols)
     e2 = tuple(c[k] - c[:, None] for c in cols)
-    g11 = sum(a * a for a in e1)
-    g12 = sum(a * b for a, b in zip(e1, e2, strict=True))
-    g22 = sum(b * b for b in e2)
+    if points.dtype == jnp.float64:
+        # Its range holds any realistic cloud (edges within 1e-75 .. 1e75); the scaling
+        # cost the mass matrix's first call at 100k points 0.1-0.3 s of compilation.
+        scale, u1, u2 = 1.0, e1, e2
+    else:
+        first = rings.triangles[0, 0]  # a reduction over all edges kept XLA from fusing
+        big = jnp.max(jnp.abs(points[first[1:]] - points[first[0]]))
+        exponent = jnp.frexp(jnp.where(big > 0, big, 1.0))[1]  # NaN / inf: 1, they stay
+        scale = jax.lax.stop_gradient(jnp.ldexp(jnp.ones((), points.dtype), exponent))
+        inv = 1.0 / scale
+        u1, u2 = (tuple(a * inv for a in e) for e in (e1, e2))  # exact: a power of two
+    g11 = sum(a * a for a in u1)
+    g12 = sum(a * b for a, b in zip(u1, u2, strict=True))
+    g22 = sum(b * b for b in u2)
     det = g11 * g22 - g12 * g12  # Gram determinant: |e1 x e2|^2 in any R^n
     eps = jnp.finfo(points.dtype).eps
     # Written as "not degenerate", so that a NaN coordinate (traced, so not caught on entry)
@@ -96,6 +114,7 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
     return _Parts(
         e1=e1,
         e2=e2,
+        scale=scale,
         g11=g11,
         g12=g12,
         g22=g22,
@@ -110,14 +129,17 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
 def _geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
     rings = unfolded(rings)
     q = _parts(points, rings)
-    ginv = (q.g22 * q.inv_det, -q.g12 * q.inv_det, q.g11 * q.inv_det)
-    grad_j = [ginv[0] * a + ginv[1] * b for a, b in zip(q.e1, q.e2, strict=True)]
-    grad_k = [ginv[1] * a + ginv[2] * b for a, b in zip(q.e1, q.e2, strict=True)]
+    inv = 1.0 / q.scale
+    ginv = (q.g22 * q.inv_det, -q.g12 * q.inv_det, q.g11 * q.inv_det)  # times scale^2
+    # Scaled edges (e / scale), so that no intermediate leaves the range: ginv e / scale^2.
+    u = [(a * inv, b * inv) for a, b in zip(q.e1, q.e2, strict=True)]
+    grad_j = [(ginv[0] * a + ginv[1] * b) * inv for a, b in u]
+    grad_k = [(ginv[1] * a + ginv[2] * b) * inv for a, b in u]
     grad_i = [-(a + b) for a, b in zip(grad_j, grad_k, strict=True)]
     return TriangleGeometry(
         edges=jnp.stack([jnp.stack(q.e1, -1), jnp.stack(q.e2, -1)], axis=2),
-        metric=jnp.stack([q.g11, q.g12, q.g22], axis=-1),
-        inverse_metric=jnp.stack(ginv, axis=-1),
+        metric=jnp.stack([q.g11, q.g12, q.g22], axis=-1) * (q.scale * q.scale),
+        inverse_metric=jnp.stack(ginv, axis=-1) * (inv * inv),
         area=q.area,
         cot=jnp.stack([q.cot(c) for c in range(3)], axis=-1),
         hat_gradients=jnp.stack([jnp.stack(g, -1) for g in (grad_i, grad_j, grad_k)], axis=2),

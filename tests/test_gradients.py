@@ -53,6 +53,25 @@ def test_pca_gradients_on_symmetric_neighbourhoods(rng):
     _check_directional(lambda p: jnp.sum(lmm.pca_normals(p, rings) * w), points, rng)
 
 
+def test_float32_far_from_unit_scale(ellipsoid):
+    """float32 holds 1e-38 .. 3e38: the metric's products (length^4) and the derivatives of
+    their inverses (length^-6) left it for a unit cloud measured in micrometres (infinite
+    gradients) or scaled by 1e20 (NaN). The geometry is now formed in units of a power of
+    two near the edge length, exactly."""
+    points, rings = ellipsoid
+    f = jnp.asarray(np.sin(3 * points[:, 0]), jnp.float32)
+    unit = float(lmm.area(points, rings))
+    for scale in (1e-6, 1e11, 1e15):
+        p = jnp.asarray(points * scale, jnp.float32)
+        assert float(lmm.area(p, rings)) / scale**2 == pytest.approx(unit, rel=1e-5), scale
+        for loss in (
+            lambda q: jnp.sum(lmm.laplacian(q, rings, f) * f),
+            lambda q: lmm.triangle_geometry(q, rings).inverse_metric.sum(),
+            lambda q: jnp.sum(lmm.stiffness_matrix(q, rings) @ f),
+        ):
+            assert np.isfinite(np.asarray(jax.grad(loss)(p))).all(), scale
+
+
 def test_grad_agrees_with_jvp_and_is_jittable(ellipsoid, rng):
     points, rings = ellipsoid
     x = jnp.asarray(points)

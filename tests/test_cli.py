@@ -81,8 +81,8 @@ def _write(kind: str, path, points, faces) -> None:
         np.savetxt(path, points, fmt="%.17g", header="a sphere\nx y z")  # '# ' comment lines
     elif kind == "txt-header":
         np.savetxt(path, points, fmt="%.17g", header="x y z", comments="")
-    elif kind == "csv-bom":  # a spreadsheet export: byte-order mark, then the header
-        text = "x,y,z\n" + "".join(",".join(f"{c:.17g}" for c in p) + "\n" for p in points)
+    elif kind == "csv-bom":  # a byte-order mark before the first row (it was dropped)
+        text = "".join(",".join(f"{c:.17g}" for c in p) + "\n" for p in points)
         path.write_text(text, encoding="utf-8-sig")
     elif kind == "obj-weights":  # "v x y z w" (w a weight, 1 by default), as some writers do
         path.write_text("".join(f"v {x:.17g} {y:.17g} {z:.17g} 1\n" for x, y, z in points))

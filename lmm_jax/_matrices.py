@@ -50,7 +50,8 @@ class RingMatrix:
         differentiable, jit-able."""
         # Checked: another leading size would broadcast against the diagonal, and the gathers
         # of the off-diagonal clamp their indices (a wrong result, not an error).
-        x = _validate.point_field("x", x, self.shape[0], self.diagonal.dtype)
+        # A product passes NaN on, so x's values are not inspected (a host sync per product).
+        x = _validate.point_field("x", x, self.shape[0], self.diagonal.dtype, finite=False)
         d = self.diagonal.reshape(self.diagonal.shape + (1,) * (x.ndim - 1))
         out = d * x
         if self.offdiag is not None:

@@ -22,12 +22,11 @@ from ._rings import Rings
 __all__ = ["poisson", "heat"]
 
 
-def _cg(operator, rhs, x0, tol, maxiter):
-    """Conjugate gradients (implicit derivatives), NaN where the problem has NaN in it."""
-    x, _ = cg(operator, rhs, x0=x0, tol=tol, maxiter=maxiter)
-    # CG stops at once on a NaN residual and returns x0, a finite wrong answer for NaN data
-    # (traced, so not checked on entry). One product with the operator shows it.
-    ok = jnp.all(jnp.isfinite(rhs)) & jnp.all(jnp.isfinite(operator(rhs)))
+def _nan_unless_finite(x, *data):
+    """``x``, or NaN if the problem's ``data`` (pytrees) hold a NaN or inf: CG stops at once on
+    a NaN residual and returns its start, a finite wrong answer for NaN data that were traced
+    (so not checked on entry). Checked once per solve, not per CG step or heat step."""
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(data)]))
     return jnp.where(ok, x, jnp.nan)
 
 
@@ -124,7 +123,8 @@ def _poisson(points, rings, f, lumped, symmetrize, tol, maxiter):
     def operator(u):
         return s @ u + gauge(u)
 
-    return _cg(operator, rhs, jnp.zeros_like(rhs), tol, maxiter)
+    u, _ = cg(operator, rhs, tol=tol, maxiter=maxiter)
+    return _nan_unless_finite(u, s, m, f)
 
 
 def heat(
@@ -191,8 +191,9 @@ def _heat(points, rings, u0, t, steps, lumped, symmetrize, tol, maxiter):
         return a * (m @ x) + b * (s @ x + gauge(x))
 
     def step(v, _):  # v_{n+1} = (M + dt S)^(-1) M v_n = a (a M + b S')^(-1) M v_n
-        return a * _cg(operator, m @ v, v, tol, maxiter), None
+        y, _ = cg(operator, m @ v, x0=v, tol=tol, maxiter=maxiter)
+        return a * y, None
 
     c = mean(u0)
     v, _ = jax.lax.scan(step, u0 - c, None, length=steps)
-    return c + v
+    return _nan_unless_finite(c + v, s, m, u0, t)

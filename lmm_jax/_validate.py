@@ -182,8 +182,9 @@ def native(a):
     return a
 
 
-def point_field(name: str, values, n_points: int, dtype):
-    """A per-point field ``(N, ...)``, promoted to the points' floating dtype."""
+def point_field(name: str, values, n_points: int, dtype, *, finite: bool = True):
+    """A per-point field ``(N, ...)``, promoted to the points' floating dtype; with ``finite``
+    (where a NaN would give a finite wrong answer, e.g. a solve) concrete NaN/inf refused."""
     if not hasattr(values, "shape") or not hasattr(values, "dtype"):
         values = np.asarray(values)
     check_dtype(name, values.dtype, allow_int=True)
@@ -191,7 +192,7 @@ def point_field(name: str, values, n_points: int, dtype):
         raise ValueError(
             f"{name} must have one value per point, shape ({n_points}, ...), got {values.shape}"
         )
-    bad = _not_finite(native(values))
+    bad = _not_finite(native(values)) if finite else None
     if bad is not None:
         raise ValueError(
             f"{name} contains NaN or infinite values at {np.count_nonzero(bad)} points "

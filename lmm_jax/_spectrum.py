@@ -50,19 +50,25 @@ def _finite(*arrays) -> bool:
     return all(np.isfinite(a).all() for a in arrays)
 
 
+def _check_mass(m_diag) -> None:
+    """Refuse a mass matrix with a zero row: SciPy would fail on it ("B is not positive
+    definite", a singular LU) and the JAX solvers return NaN."""
+    dead = np.asarray(m_diag) <= 0
+    if dead.any():
+        raise ValueError(
+            f"eigs: the mass matrix is singular: {np.count_nonzero(dead)} points have no ring "
+            f"area (first: {_validate._first_bad(dead)}), every triangle at them degenerate "
+            "(points moved onto each other); move them apart or rebuild the rings"
+        )
+
+
 def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
     """The k smallest eigenpairs of ``S v = lambda M v`` on the host (NumPy in, NumPy out)."""
     dtype = np.asarray(s_diag).dtype
     n = np.shape(s_diag)[0]
     if not _finite(s_diag, s_off, m_diag, m_off):
         return np.full(k, np.nan, dtype), np.full((n, k), np.nan, dtype)
-    dead = np.asarray(m_diag) <= 0
-    if dead.any():  # SciPy would fail on it: "B is not positive definite" / a singular LU
-        raise ValueError(
-            f"eigs: the mass matrix is singular: {np.count_nonzero(dead)} points have no ring "
-            f"area (first: {_validate._first_bad(dead)}), every triangle at them degenerate "
-            "(points moved onto each other); move them apart or rebuild the rings"
-        )
+    _check_mass(m_diag)
     s, m = _host_matrices(s_diag, s_off, m_diag, m_off, cols)
     if method == "dense":
         vals, vecs = scipy.linalg.eigh(s.toarray(), m.toarray(), subset_by_index=[0, k - 1])
@@ -314,6 +320,8 @@ def _on_host(fn, shapes, *args):
 
 
 def _solve(s: RingMatrix, m: RingMatrix, k: int, method: str):
+    if method.startswith("jax") and not isinstance(m.diagonal, jax.core.Tracer):
+        _check_mass(m.diagonal)  # traced, a zero row gives NaN (its values cannot be seen)
     if method == "jax-dense":
         return _jax_dense(s, m, k)
     if method == "jax-lobpcg":
@@ -440,8 +448,10 @@ def eigs(
         ``jax.jvp`` of ``jax.grad`` works.
 
     Raises:
-        TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points; in the
-            backward pass, ``ValueError`` for an eigenvector of a repeated eigenvalue.
+        TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points; a mass
+            matrix with a zero row (points moved onto each other: every triangle at a point
+            degenerate; under ``jit`` the JAX methods give NaN there); in the backward pass,
+            ``ValueError`` for an eigenvector of a repeated eigenvalue.
         RuntimeError: the shift-invert factorization failed, or ARPACK or LOBPCG did not
             converge (in eager mode; under ``jit`` the same message arrives wrapped by the
             runtime).

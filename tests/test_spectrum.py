@@ -238,13 +238,13 @@ def test_bad_k(ellipsoid):
 
 def test_collapsed_ring_is_named(ellipsoid):
     """A ring moved onto its centre leaves a zero row in M: SciPy raised LinAlgError ("B is
-    not positive definite") or a singular factorization."""
+    not positive definite") or a singular factorization, and the JAX solvers NaN."""
     points, rings = ellipsoid
     ring = np.asarray(rings.neighbors)[5][np.asarray(rings.neighbor_mask)[5]]
     collapsed = np.array(points)
     collapsed[ring] = points[5]
-    for method in ("dense", "sparse"):
-        for lumped in (True, False):
+    for method in ("dense", "sparse", "jax-dense", "jax-lobpcg"):
+        for lumped in (True, False) if method != "jax-lobpcg" else (True,):
             with pytest.raises(ValueError, match=r"mass matrix is singular: \d+ points .*first: 5"):
                 lmm.eigs(collapsed, rings, 4, method=method, lumped=lumped)
 

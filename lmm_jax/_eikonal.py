@@ -58,7 +58,8 @@ class _Edges(NamedTuple):
     a: jax.Array  # (N, T)
     h: jax.Array
     length: jax.Array
-    valid: jax.Array  # (N, T) bool
+    valid: jax.Array  # (N, T) bool: the opposite edge has a length (the triangle update)
+    real: jax.Array  # (N, T) bool: a ring triangle, not padding (the edge updates)
 
 
 def _safe_sqrt(x, ok):
@@ -85,7 +86,7 @@ def _edges(points: jax.Array, rings: Rings) -> _Edges:
     # of length^4 against h2's length^2: from coordinates of 1e16 on every height counted as
     # zero and the distances came out wrong by up to 90% (scale covariance broke).
     h = _safe_sqrt(h2, h2 > jnp.finfo(points.dtype).eps ** 2 * ee)
-    return _Edges(tri[..., 1], tri[..., 2], a, h, length, valid)
+    return _Edges(tri[..., 1], tri[..., 2], a, h, length, valid, rings.triangle_mask)
 
 
 def _planar(dj, dk, a, h, length):
@@ -139,9 +140,12 @@ def _updates(g: _Edges, values: jax.Array, rows, scheme: str, known=None) -> jax
     # solution is unique and fast marching is exact; on i.i.d. random spheres it also halves
     # the circular update's error, whose non-causal updates undershoot.
     upper = jnp.maximum(jnp.where(both, dj, 0.0), jnp.where(both, dk, 0.0))
-    tri = jnp.minimum(jnp.maximum(tri, upper), jnp.minimum(edge_j, edge_k))
+    edges = jnp.minimum(edge_j, edge_k)
+    tri = jnp.where(g.valid[rows], jnp.minimum(jnp.maximum(tri, upper), edges), edges)
     one = jnp.where(fj, edge_j, edge_k)
-    return jnp.where(g.valid[rows] & (fj | fk), jnp.where(both, tri, one), jnp.inf)
+    # A triangle whose opposite edge has collapsed (j and k coincide) still has its edge
+    # updates: a point whose whole ring was moved onto one place stayed at inf without them.
+    return jnp.where(g.real[rows] & (fj | fk), jnp.where(both, tri, one), jnp.inf)
 
 
 def _relax(g: _Edges, d: jax.Array, fixed: jax.Array, rows, scheme: str) -> jax.Array:

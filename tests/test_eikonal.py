@@ -227,6 +227,23 @@ def test_gradient_is_finite_where_points_coincide(ellipsoid):
     assert np.isfinite(np.asarray(on_point)).all()
 
 
+
+
+def test_point_whose_ring_collapsed_takes_its_neighbours_distance(ellipsoid):
+    """Every ring neighbour of a point moved onto it: all its ring triangles have a zero
+    opposite edge, and with no update left the point stayed at inf."""
+    points, rings = ellipsoid
+    ring = np.asarray(rings.neighbors)[5][np.asarray(rings.neighbor_mask)[5]]
+    collapsed = np.array(points)
+    collapsed[ring] = points[5]
+    for method in lmm.DISTANCE_METHODS:
+        d = np.asarray(lmm.distance(collapsed, rings, 0, method=method))
+        assert np.isfinite(d).all(), method
+        np.testing.assert_allclose(d[ring], d[5], rtol=1e-12)
+        g = jax.grad(lambda p, m=method: jnp.sum(lmm.distance(p, rings, 0, method=m)))(
+            jnp.asarray(collapsed)
+        )
+        assert np.isfinite(np.asarray(g)).all(), method
 # --- invariance ---------------------------------------------------------------------------
 
 
@@ -352,6 +369,7 @@ def test_triangle_update_is_monotone_and_causal_at_obtuse_angles(scheme, rng):
         a[:, None],
         h[:, None],
         jnp.ones((m, 1)),
+        jnp.ones((m, 1), bool),
         jnp.ones((m, 1), bool),
     )
     u = np.asarray(_updates(geo, values, idx, scheme)[:, 0])

@@ -71,7 +71,21 @@ class _Parts(NamedTuple):
 
     @property
     def area(self) -> jax.Array:
-        return 0.5 * self.root * self.scale * self.scale
+        return self.scaled_area * self.scale * self.scale
+
+    @property
+    def scaled_area(self) -> jax.Array:
+        return 0.5 * self.root  # the area / scale^2
+
+    def per_area(self, x: jax.Array, parts: float = 1.0) -> jax.Array:
+        """``x`` over each ring's area divided by ``parts`` (exact zeros where it is 0).
+
+        Divided by the area over ``scale^2``, then by ``scale`` twice: the same bits, since
+        ``scale`` is a power of two, but the adjoint of ``x / a``, ``x / a^2``, stays in
+        float32's range (with the area itself it overflowed at edges of 1e-10, where the
+        result does not)."""
+        inv = 1.0 / self.scale
+        return safe_divide(x, jnp.sum(self.scaled_area, axis=1) / parts) * inv * inv
 
     def area_inverse_metric(self) -> tuple[jax.Array, jax.Array, jax.Array]:
         """The area times ``(g^11, g^12, g^22)`` (eq. 4): ``(g22, -g12, g11) / (2 sqrt(det))``,

@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _validate
-from ._geometry import _parts, safe_divide
+from ._geometry import _parts
 from ._rings import Rings, unfolded
 
 __all__ = ["gradient", "divergence", "laplacian"]
@@ -60,7 +60,7 @@ def _gradient(points, rings, f):
         jnp.sum(c1 * a[..., None] + c2 * b[..., None], axis=1)
         for a, b in zip(q.e1, q.e2, strict=True)
     ]
-    return safe_divide(jnp.stack(total, axis=-1), jnp.sum(q.area, axis=1))
+    return q.per_area(jnp.stack(total, axis=-1))
 
 
 def divergence(points: jax.Array, rings: Rings, vector_field: jax.Array) -> jax.Array:
@@ -98,7 +98,7 @@ def _divergence(points, rings, v):
         a, b = a[..., None], b[..., None]
         dots = [dots[0] + dv1 * a, dots[1] + dv1 * b, dots[2] + dv2 * a, dots[3] + dv2 * b]
     div_t = w[0] * dots[0] + w[1] * (dots[1] + dots[2]) + w[2] * dots[3]
-    return safe_divide(jnp.sum(div_t, axis=1), jnp.sum(q.area, axis=1))
+    return q.per_area(jnp.sum(div_t, axis=1))
 
 
 def laplacian(
@@ -136,5 +136,5 @@ def _laplacian(points, rings, f, normalized):
     # The angle at k is opposite the edge (i, j), the angle at j opposite (i, k).
     out = jnp.sum(0.5 * (q.cot(2)[..., None] * d1 + q.cot(1)[..., None] * d2), axis=1)
     if normalized:
-        out = safe_divide(out, jnp.sum(q.area, axis=1) / 3.0)
+        out = q.per_area(out, 3.0)  # a third of the ring area: the lumped mass
     return out

@@ -227,8 +227,6 @@ def test_gradient_is_finite_where_points_coincide(ellipsoid):
     assert np.isfinite(np.asarray(on_point)).all()
 
 
-
-
 def test_point_whose_ring_collapsed_takes_its_neighbours_distance(ellipsoid):
     """Every ring neighbour of a point moved onto it: all its ring triangles have a zero
     opposite edge, and with no update left the point stayed at inf."""
@@ -244,6 +242,8 @@ def test_point_whose_ring_collapsed_takes_its_neighbours_distance(ellipsoid):
             jnp.asarray(collapsed)
         )
         assert np.isfinite(np.asarray(g)).all(), method
+
+
 # --- invariance ---------------------------------------------------------------------------
 
 

@@ -70,6 +70,17 @@ def test_float32_far_from_unit_scale(ellipsoid):
             lambda q: jnp.sum(lmm.stiffness_matrix(q, rings) @ f),
         ):
             assert np.isfinite(np.asarray(jax.grad(loss)(p))).all(), scale
+    # Edges of 1e-11: the operators' gradients are near 1e33 there, in range, but the adjoint
+    # of their division by the ring area (x / area^2) was not (all infinite).
+    scale, w = 1e-10, jnp.asarray(np.cos(points), jnp.float32)
+    for loss in (
+        lambda q: jnp.sum(lmm.laplacian(q, rings, f) * f),
+        lambda q: jnp.sum(lmm.gradient(q, rings, f) * w),
+        lambda q: jnp.sum(lmm.divergence(q, rings, w) * f),
+    ):
+        g32 = np.asarray(jax.grad(loss)(jnp.asarray(points * scale, jnp.float32)), np.float64)
+        g64 = np.asarray(jax.grad(loss)(jnp.asarray(points * scale)))
+        assert np.linalg.norm(g32 - g64) <= 1e-4 * np.linalg.norm(g64)
 
 
 def test_grad_agrees_with_jvp_and_is_jittable(ellipsoid, rng):

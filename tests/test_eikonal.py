@@ -124,6 +124,23 @@ def test_source_points_on_the_surface(sphere4k, rng):
     assert abs(float(jnp.sum(grad * direction)) - float(fd)) <= 1e-4 * abs(float(fd))
 
 
+def test_source_in_no_other_ring_reaches_the_whole_cloud():
+    """On a noisy sphere a few points are in no ring but their own: nothing propagated from
+    such a source, and every other distance was inf. Its ring vertices are now seeded."""
+    rng = np.random.default_rng(0)
+    points = lmm.random_sphere(2000, seed=0) * (1 + 0.02 * rng.standard_normal((2000, 1)))
+    rings = lmm.build_rings(points)
+    tris = np.asarray(rings.triangles)[np.asarray(rings.triangle_mask)]
+    alone = np.setdiff1d(np.arange(2000), tris[:, 1:])
+    assert rings.n_components == 1 and alone.size > 0  # the case this test is about
+    source = int(alone[0])
+    d = np.asarray(lmm.distance(points, rings, source))
+    assert np.isfinite(d).all()
+    for other in (0, 1, 2):  # symmetric to first order: the distance back to the source
+        back = float(lmm.distance(points, rings, other)[source])
+        assert d[other] == pytest.approx(back, rel=0.02)
+
+
 def test_other_component_is_at_infinity(two_spheres):
     points, rings = two_spheres
     assert rings.n_components == 2

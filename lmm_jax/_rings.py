@@ -1829,6 +1829,13 @@ def build_rings(
     kp = min(_K_START, n_pts // 2) if k is None else k0
     kp = _validate.integer("k_pca", kp if k_pca is None else k_pca, 2, n_pts - 1)
 
+    # The construction compares squared distances, which leave float64's range beyond about
+    # 1e+-150 (at 1e200 the k-d tree's distances overflowed; at 1e-200 distinct points were
+    # "all identical"). Such a cloud is scaled by a power of two: exactly, and the rings do
+    # not depend on scale.
+    big = np.abs(pts).max()
+    if not 1e-100 < big < 1e100:
+        pts = pts * 2.0 ** -int(np.frexp(big)[1]) if big > 0 else pts
     centred = pts - pts.mean(axis=0)
     spread = np.linalg.eigvalsh(centred.T @ centred)[::-1]
     if spread[0] == 0.0:

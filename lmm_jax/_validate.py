@@ -149,30 +149,49 @@ def kernel_points(points, rings):
             f"points has shape {tuple(points.shape)} but rings were built for a cloud of shape "
             f"{expected}; rebuild them with lmm_jax.build_rings(points)"
         )
-    bad = _not_finite(points)
-    if bad is not None:
+    big = _magnitude(points)
+    if big is not None and not np.isfinite(big):
         raise ValueError(
-            f"points contains NaN or infinite coordinates (rows {_first_bad(bad)}); "
-            "the operators need finite coordinates"
+            f"points contains NaN or infinite coordinates (rows {_first_bad(_bad_rows(points))});"
+            " the operators need finite coordinates"
+        )
+    # The kernels form products of four coordinates (the Gram determinant); float64 is not
+    # rescaled (see _geometry._parts), so beyond these its areas came out inf or exactly 0.
+    if big is not None and points.dtype == np.float64 and not (big == 0 or 1e-70 <= big <= 1e76):
+        raise ValueError(
+            f"points has coordinates of magnitude up to {big:.3g}, outside the float64 "
+            "kernels' range (about 1e-70 .. 1e76); rescale the cloud, e.g. points / "
+            f"{big:.3g} (the rings do not depend on scale), and scale the results back"
         )
     # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
     return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)
 
 
+def _magnitude(a) -> float | None:
+    """``max |a|`` of a concrete array (NaN if it holds NaN), ``None`` if ``a`` is traced
+    (its values cannot be inspected). One reduction, on the host for NumPy arrays (no device
+    kernel to compile)."""
+    if isinstance(a, jax.core.Tracer):
+        return None
+    if a.size == 0:
+        return 0.0
+    if isinstance(a, np.ndarray):
+        return float(np.max(np.abs(a)))
+    big = jnp.max(jnp.abs(a))
+    if isinstance(big, jax.core.Tracer):  # a constant of a function being traced
+        return None
+    return float(big)
+
+
+def _bad_rows(a) -> np.ndarray:
+    return ~np.isfinite(np.asarray(a)).reshape(a.shape[0], -1).all(axis=1)
+
+
 def _not_finite(a) -> np.ndarray | None:
     """The rows of a concrete array ``a`` with a NaN or infinite entry, ``None`` if there are
     none or ``a`` is traced (whose values cannot be inspected)."""
-    if isinstance(a, jax.core.Tracer):
-        return None
-    if isinstance(a, np.ndarray):  # on the host: no device kernel to compile
-        finite = np.isfinite(a).all()
-    else:
-        finite = jnp.isfinite(a).all()
-        if isinstance(finite, jax.core.Tracer):  # a constant of a function being traced
-            return None
-    if bool(finite):
-        return None
-    return ~np.isfinite(np.asarray(a)).reshape(a.shape[0], -1).all(axis=1)
+    big = _magnitude(a)
+    return None if big is None or np.isfinite(big) else _bad_rows(a)
 
 
 def native(a):

@@ -31,6 +31,24 @@ def test_non_finite_points_in_kernels(cloud):
             fun(points, rings)
 
 
+def test_extreme_scales(cloud):
+    """Squared distances leave float64 beyond about 1e+-150: at 1e200 build_rings raised an
+    IndexError from the k-d tree, at 1e-200 it called distinct points "all identical", and at
+    1e+-150 the rings covered the sphere several times. It now builds the unit cloud's rings
+    at any scale; the float64 kernels, which do not rescale, refuse what they cannot hold
+    (their areas came out inf or exactly 0) and say how to rescale."""
+    rings = lmm.build_rings(cloud)
+    for scale in (1e200, 1e150, 1e-150, 1e-200, 2.0**-1000):
+        scaled = lmm.build_rings(cloud * scale)
+        for field in ("triangles", "neighbors", "twin", "opposite"):
+            assert np.array_equal(getattr(scaled, field), getattr(rings, field)), (scale, field)
+        with pytest.raises(ValueError, match="magnitude up to .* rescale the cloud"):
+            lmm.area(cloud * scale, scaled)
+    for scale in (1e-60, 1e70):  # inside the range: the unit cloud's area, scaled
+        area = float(lmm.area(cloud * scale, rings)) / scale**2
+        assert area == pytest.approx(float(lmm.area(cloud, rings)), rel=1e-12)
+
+
 @pytest.mark.parametrize(
     "points, match",
     [

@@ -459,7 +459,9 @@ def distance(
             point's ring). Or source points on the surface, a float array ``(n,)`` or
             ``(m, n)``: the nearest cloud point and its ring vertices start at their Euclidean
             distance to the source point (differentiable in ``points``; the source points are
-            not differentiated). Concrete host values, validated here.
+            not differentiated). Concrete host values, validated here; that a source point
+            lies on the surface is checked only against concrete ``points`` (not under
+            ``jit``, where one off the surface gives distances from its nearest cloud point).
         method: ``"parallel"`` (the default: the fast iterative method, parallel updates of the
             active band near the front; fastest as measured in ``benchmarks/eikonal.py`` and the
             variant for accelerators), ``"fmm"`` (fast marching with a tournament-tree queue) or

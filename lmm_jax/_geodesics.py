@@ -160,11 +160,10 @@ def geodesic_path(
     if sources.size == 0:
         raise ValueError("distance has no zeros, so no source to trace back to")
     k = _validate.integer("k", k, 6, rings.n_points)
-    if isinstance(start, numbers.Integral) and not isinstance(start, bool):
-        start_index = _validate.integer("start", start, 0, rings.n_points - 1)
+    index = np.ndim(start) == 0 and np.asarray(start).dtype.kind in "iu"  # 0-d arrays too
+    if index or (isinstance(start, numbers.Integral) and not isinstance(start, bool)):
+        start_index = _validate.integer("start", int(start), 0, rings.n_points - 1)
         current = pts[start_index]
-        if not np.isfinite(dist[start_index]):
-            raise ValueError(f"start {start_index} is not connected to any source (distance inf)")
     else:
         current = np.asarray(start)
         if current.dtype.kind not in "fiu":
@@ -194,6 +193,10 @@ def geodesic_path(
             f"{radius:.3g}: give a point on (or near) the sampled surface, or a point index"
         )
     d_start = dist[nearest_point]
+    if not np.isfinite(d_start):
+        raise ValueError(
+            f"start is not connected to any source (distance inf at point {nearest_point})"
+        )
     if max_steps is None:
         max_steps = int(4 * d_start / step) + 100
     max_steps = _validate.integer("max_steps", max_steps, 1, 2**62)

@@ -46,6 +46,11 @@ def integrate(
         return jnp.tensordot(w, f, axes=(0, 0))
     g = _validate.point_field("g", g, rings.n_points, points.dtype)
     mg = m @ g
+    if f.ndim == mg.ndim and f.shape != mg.shape:
+        raise ValueError(
+            f"f and g must have the same channels when both have them, got {f.shape} and "
+            f"{g.shape}; or give one of them the shape (N,)"
+        )
     if f.ndim == mg.ndim:
         return jnp.sum(f * mg, axis=0)
     return jnp.tensordot(f, mg, axes=(0, 0))

@@ -166,6 +166,17 @@ def _mass(points: jax.Array, rings: Rings, lumped: bool) -> RingMatrix:
     return RingMatrix(diag, off, rings.neighbors)
 
 
+def check_symmetrize(symmetrize) -> str:
+    """The ``symmetrize`` option of :func:`stiffness_matrix`, checked before it reaches a
+    jitted function as a static argument (which must be hashable)."""
+    if not isinstance(symmetrize, str) or symmetrize not in SYMMETRIZE:
+        raise ValueError(
+            "symmetrize must be 'select' (eq. 25), 'average', 'average-raw' (eq. 24) or "
+            f"'elements' (ring triangles as linear elements), got {symmetrize!r}"
+        )
+    return symmetrize
+
+
 def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select") -> RingMatrix:
     """Stiffness matrix of the point cloud (eq. 23-25), positive semi-definite convention.
 
@@ -210,12 +221,8 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
         :class:`RingMatrix`, symmetric, in the dtype of ``points``. Differentiable with respect
         to ``points`` (at ties of eq. 25 the derivative is the average of both sides).
     """
-    if symmetrize not in SYMMETRIZE:
-        raise ValueError(
-            "symmetrize must be 'select' (eq. 25), 'average', 'average-raw' (eq. 24) or "
-            f"'elements' (ring triangles as linear elements), got {symmetrize!r}"
-        )
-    return _stiffness(_validate.kernel_points(points, rings), rings, symmetrize)
+    points = _validate.kernel_points(points, rings)
+    return _stiffness(points, rings, check_symmetrize(symmetrize))
 
 
 @functools.partial(jax.jit, static_argnames="symmetrize")

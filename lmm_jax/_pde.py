@@ -16,18 +16,10 @@ import numpy as np
 from jax.scipy.sparse.linalg import cg
 
 from . import _validate
-from ._matrices import mass_matrix, stiffness_matrix
+from ._matrices import check_symmetrize, mass_matrix, stiffness_matrix
 from ._rings import Rings
 
 __all__ = ["poisson", "heat"]
-
-
-def _nan_unless_finite(x, *data):
-    """``x``, or NaN if the problem's ``data`` (pytrees) hold a NaN or inf: CG stops at once on
-    a NaN residual and returns its start, a finite wrong answer for NaN data that were traced
-    (so not checked on entry). Checked once per solve, not per CG step or heat step."""
-    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(data)]))
-    return jnp.where(ok, x, jnp.nan)
 
 
 def _gauge(s, m, like):
@@ -110,7 +102,7 @@ def poisson(
             f"poisson needs a connected cloud, but the rings form {rings.n_components} "
             "components (the solution would be defined only up to one constant each)"
         )
-    return _poisson(points, rings, f, lumped, symmetrize, tol, maxiter)
+    return _poisson(points, rings, f, lumped, check_symmetrize(symmetrize), tol, maxiter)
 
 
 @functools.partial(jax.jit, static_argnums=(3, 4, 5, 6))
@@ -124,7 +116,7 @@ def _poisson(points, rings, f, lumped, symmetrize, tol, maxiter):
         return s @ u + gauge(u)
 
     u, _ = cg(operator, rhs, tol=tol, maxiter=maxiter)
-    return _nan_unless_finite(u, s, m, f)
+    return _validate.nan_unless_finite(u, s, m, f)
 
 
 def heat(
@@ -174,6 +166,7 @@ def heat(
             f"t must be positive and finite, got {t} (as t grows the flow tends to the "
             "M-weighted mean of u0)"
         )
+    symmetrize = check_symmetrize(symmetrize)
     return _heat(
         points, rings, u0, jnp.asarray(t, points.dtype), steps, lumped, symmetrize, tol, maxiter
     )
@@ -196,4 +189,4 @@ def _heat(points, rings, u0, t, steps, lumped, symmetrize, tol, maxiter):
 
     c = mean(u0)
     v, _ = jax.lax.scan(step, u0 - c, None, length=steps)
-    return _nan_unless_finite(c + v, s, m, u0, t)
+    return _validate.nan_unless_finite(c + v, s, m, u0, t)

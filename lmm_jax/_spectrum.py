@@ -120,7 +120,7 @@ def _jax_dense(s: RingMatrix, m: RingMatrix, k: int):
         c = jax.scipy.linalg.solve_triangular(chol, half.T, lower=True)
         vals, w = jnp.linalg.eigh(0.5 * (c + c.T))
         vecs = jax.scipy.linalg.solve_triangular(chol.T, w[:, :k], lower=False)
-    return vals[:k], _fix_signs(vecs)
+    return _validate.nan_unless_finite((vals[:k], _fix_signs(vecs)), s, m)
 
 
 # LOBPCG: iteration cap, the degree of its Chebyshev preconditioner, and the residual target

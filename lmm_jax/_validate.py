@@ -218,3 +218,12 @@ def point_field(name: str, values, n_points: int, dtype, *, finite: bool = True)
             f"(first: {_first_bad(bad)}); give every point a finite value"
         )
     return jnp.asarray(values, dtype=jnp.result_type(dtype, jnp.float32))
+
+
+def nan_unless_finite(x, *data):
+    """``x``, or NaN if the problem's ``data`` (pytrees) hold a NaN or inf: for solvers that
+    would give a finite wrong answer on NaN data that were traced (so not checked on entry),
+    such as CG (it stops at once on a NaN residual and returns its start) or a dense ``eigh``
+    (finite eigenvalues beside NaN ones). Checked once per solve, not per step."""
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(data)]))
+    return jax.tree_util.tree_map(lambda y: jnp.where(ok, y, jnp.nan), x)

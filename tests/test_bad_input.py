@@ -232,6 +232,23 @@ def test_field_shapes_checked(cloud):
         lmm.divergence(cloud, rings, np.ones((300, 2)))
     with pytest.raises(TypeError, match="g must be real"):
         lmm.integrate(cloud, rings, np.ones(300), np.ones(300, complex))
+    with pytest.raises(ValueError, match="f and g must have the same channels"):
+        lmm.integrate(cloud, rings, np.ones((300, 2)), np.ones((300, 3)))
+
+
+def test_symmetrize_checked_before_the_jitted_solvers(cloud):
+    """A list reached poisson's and heat's jit as a static argument: JAX's hashing error."""
+    rings = lmm.build_rings(cloud)
+    z = cloud[:, 2]
+    for call in (
+        lambda s: lmm.stiffness_matrix(cloud, rings, s),
+        lambda s: lmm.poisson(cloud, rings, z, symmetrize=s),
+        lambda s: lmm.heat(cloud, rings, z, 0.1, symmetrize=s),
+        lambda s: lmm.eigs(cloud, rings, 3, symmetrize=s),
+    ):
+        for bad in (["elements"], "mean"):
+            with pytest.raises(ValueError, match="symmetrize must be"):
+                call(bad)
 
 
 def test_volume_and_normals_need_a_surface_in_r3():

@@ -363,8 +363,14 @@ def test_bad_path_input(ellipsoid, two_spheres):
     with pytest.raises(TypeError, match="max_steps must be an integer"):
         lmm.geodesic_path(points, rings, d, 5, max_steps=2.5)
     far, far_rings = two_spheres
-    with pytest.raises(ValueError, match="not connected"):
-        lmm.geodesic_path(far, far_rings, lmm.distance(far, far_rings, 0), 400)
+    far_d = lmm.distance(far, far_rings, 0)
+    for start in (400, far[400]):  # a point start gave OverflowError: int(4 * inf / step)
+        with pytest.raises(ValueError, match="not connected"):
+            lmm.geodesic_path(far, far_rings, far_d, start)
+    # 0-d integer arrays are indices (as sources of distance take them).
+    by_int = lmm.geodesic_path(points, rings, d, 5)
+    for start in (np.array(5), jnp.asarray(5)):
+        np.testing.assert_array_equal(lmm.geodesic_path(points, rings, d, start), by_int)
 
 
 @pytest.mark.parametrize("scheme", ["circular", "planar"])

@@ -107,7 +107,7 @@ def test_nan_data_give_nan_not_a_finite_answer(ellipsoid):
     }
     for name, fn in traced.items():
         assert np.isfinite(np.asarray(fn(points))).all(), name
-        assert np.isnan(np.asarray(fn(bad))).any(), name
+        assert np.isnan(np.asarray(fn(bad))).all(), name  # jax-dense had finite ones
     poisson_f = jax.jit(lambda g: lmm.poisson(points, rings, g))
     assert np.isnan(np.asarray(poisson_f(f))).all()
 

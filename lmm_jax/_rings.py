@@ -1834,8 +1834,8 @@ def build_rings(
     # "all identical"). Such a cloud is scaled by a power of two: exactly, and the rings do
     # not depend on scale.
     big = np.abs(pts).max()
-    if not 1e-100 < big < 1e100:
-        pts = pts * 2.0 ** -int(np.frexp(big)[1]) if big > 0 else pts
+    if 0 < big <= 1e-100 or big >= 1e100:
+        pts = np.ldexp(pts, -int(np.frexp(big)[1]))
     centred = pts - pts.mean(axis=0)
     spread = np.linalg.eigvalsh(centred.T @ centred)[::-1]
     if spread[0] == 0.0:

@@ -280,31 +280,31 @@ def _sweep(g: _Edges, points, d, fixed, scheme: str, max_rounds: int):
     return d
 
 
-def _seeds(points, rings: Rings, sources, targets):
+def _seeds(points, rings: Rings, marked, targets):
     """The fixed points and their values: every source and its ring vertices, at their
     Euclidean distance to it (a differentiable function of ``points``; a point listed twice
-    takes the smaller). Sources are the point indices ``sources`` (m,) or, for source points
+    takes the smaller). Sources are the points ``marked`` (N,) or, for source points
     ``targets`` (m, n) off the cloud, the nearest cloud point of each.
 
-    At a source index that is what the triangle updates give its ring vertices from it (an
+    At a marked source that is what the triangle updates give its ring vertices from it (an
     edge of its ring is an edge of theirs), and they also reach a source that is in no other
     ring: without them nothing left such a point (on a noisy sphere, 3999 of 4000 distances
-    were inf)."""
-    if targets.shape[0]:
-        sources = jnp.argmin(jnp.sum((points[None] - targets[:, None]) ** 2, axis=-1), axis=1)
-        anchors = targets
-    else:
-        anchors = points[sources]
-    ring = jnp.where(rings.in_ring[sources], rings.neighbors[sources], sources[:, None])
-    pairs = jnp.concatenate([sources[:, None], ring], axis=1)
-    gap = points[pairs] - anchors[:, None]
+    were inf). Marked sources are taken by mask, over every row, so that the shapes do not
+    depend on how many there are (one compilation per cloud)."""
     n = points.shape[0]
-    value = (
-        jnp.full(n, jnp.inf, points.dtype)
-        .at[pairs.reshape(-1)]
-        .min(_length(jnp.sum(gap * gap, axis=-1)).reshape(-1))
-    )
-    fixed = jnp.zeros(n, bool).at[pairs.reshape(-1)].set(True)
+    if targets.shape[0]:
+        nearest = jnp.argmin(jnp.sum((points[None] - targets[:, None]) ** 2, axis=-1), axis=1)
+        centre, anchors = nearest, targets
+        live = jnp.ones((nearest.shape[0], rings.neighbors.shape[1] + 1), bool)
+    else:
+        centre, anchors = jnp.arange(n), points
+        live = marked[:, None] & jnp.concatenate([jnp.ones((n, 1), bool), rings.in_ring], 1)
+    ring = jnp.where(rings.in_ring[centre], rings.neighbors[centre], centre[:, None])
+    pairs = jnp.concatenate([centre[:, None], ring], axis=1).reshape(-1)
+    gap = points[pairs].reshape(live.shape + (-1,)) - anchors[:, None]
+    length = jnp.where(live, _length(jnp.sum(gap * gap, axis=-1)), jnp.inf).reshape(-1)
+    value = jnp.full(n, jnp.inf, points.dtype).at[pairs].min(length)
+    fixed = jnp.zeros(n, bool).at[pairs].max(live.reshape(-1))
     return fixed, jnp.where(fixed, value, 0.0)
 
 
@@ -322,25 +322,25 @@ def _solve(points, rings: Rings, fixed, d0, method: str, scheme: str) -> jax.Arr
 
 
 @functools.partial(jax.jit, static_argnames=("method", "scheme"))
-def _guarded_solve(points, rings: Rings, sources, targets, method: str, scheme: str):
+def _guarded_solve(points, rings: Rings, marked, targets, method: str, scheme: str):
     rings = unfolded(rings)
 
     # Under jit a non-finite coordinate cannot raise; it must not reach the solver either.
     def solve(p):
-        return _solve(p, rings, *_seeds(p, rings, sources, targets), method, scheme)
+        return _solve(p, rings, *_seeds(p, rings, marked, targets), method, scheme)
 
     finite = jnp.all(jnp.isfinite(points))
     return jax.lax.cond(finite, solve, lambda p: jnp.full(p.shape[0], jnp.nan, p.dtype), points)
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(0, 1))
-def _distance(method, scheme, points, rings, sources, targets):
-    return _guarded_solve(jax.lax.stop_gradient(points), rings, sources, targets, method, scheme)
+def _distance(method, scheme, points, rings, marked, targets):
+    return _guarded_solve(jax.lax.stop_gradient(points), rings, marked, targets, method, scheme)
 
 
-def _distance_fwd(method, scheme, points, rings, sources, targets):
-    d = _distance(method, scheme, points, rings, sources, targets)
-    return d, (points, rings, sources, targets, d)
+def _distance_fwd(method, scheme, points, rings, marked, targets):
+    d = _distance(method, scheme, points, rings, marked, targets)
+    return d, (points, rings, marked, targets, d)
 
 
 def _distance_bwd(method, scheme, res, g_d):
@@ -348,11 +348,11 @@ def _distance_bwd(method, scheme, res, g_d):
 
 
 @functools.partial(jax.jit, static_argnames=("scheme",))
-def _adjoint(scheme, points, rings, sources, targets, d, g_d):
+def _adjoint(scheme, points, rings, marked, targets, d, g_d):
     rings = unfolded(rings)
     n = d.shape[0]
     rows = jnp.arange(n)
-    fixed, _ = _seeds(points, rings, sources, targets)
+    fixed, _ = _seeds(points, rings, marked, targets)
     # The active triangle of every point at the solution; fixed points are functions of the
     # points alone (0 at source indices), unreachable ones constants (inf).
     best = jnp.argmin(_updates(_edges(points, rings), d, rows, scheme), axis=-1)
@@ -364,7 +364,7 @@ def _adjoint(scheme, points, rings, sources, targets, d, g_d):
         g = jax.tree.map(lambda x: jnp.take_along_axis(x, best[:, None], axis=1), g)
         values = jnp.where(jnp.isfinite(d), values, jnp.inf)
         update = jnp.where(live, _updates(g, values, rows, scheme)[:, 0], 0.0)
-        return jnp.where(fixed, _seeds(p, rings, sources, targets)[1], update)
+        return jnp.where(fixed, _seeds(p, rings, marked, targets)[1], update)
 
     _, pullback = jax.vjp(active, d0, points)
     rhs = jnp.where(live | fixed, g_d, 0.0)
@@ -385,8 +385,7 @@ _distance.defvjp(_distance_fwd, _distance_bwd)
 
 
 def _sources(sources, points, rings: Rings) -> tuple[np.ndarray, jax.Array]:
-    """``(indices, targets)``: the source indices ``(m,)`` (none for source points), and the
-    source points ``(m, n)`` (none for indices)."""
+    """``(marked, targets)``: a mask of source indices, or source points ``(m, n)``."""
     n_points = rings.n_points
     if isinstance(sources, jax.core.Tracer):
         raise TypeError(
@@ -403,7 +402,7 @@ def _sources(sources, points, rings: Rings) -> tuple[np.ndarray, jax.Array]:
             raise ValueError("source points must be finite")
         if not isinstance(points, jax.core.Tracer):
             _check_on_surface(np.asarray(points), rings, targets)
-        return np.zeros(0, np.int32), jnp.asarray(targets, points.dtype)
+        return np.zeros(n_points, bool), jnp.asarray(targets, points.dtype)
     if arr.dtype == np.bool_ or not (
         np.issubdtype(arr.dtype, np.integer) or isinstance(sources, numbers.Integral)
     ):
@@ -418,7 +417,9 @@ def _sources(sources, points, rings: Rings) -> tuple[np.ndarray, jax.Array]:
             f"sources must be point indices in [0, {n_points - 1}], got {arr[bad][:5].tolist()} "
             "(negative indices are not wrapped around)"
         )
-    return np.unique(arr).astype(np.int32), none
+    mask = np.zeros(n_points, bool)
+    mask[arr] = True
+    return mask, none
 
 
 def _check_on_surface(points: np.ndarray, rings: Rings, targets: np.ndarray) -> None:
@@ -489,5 +490,5 @@ def distance(
     if scheme not in _SCHEMES:
         raise ValueError(f"scheme must be one of {tuple(_SCHEMES)}, got {scheme!r}")
     points = _validate.kernel_points(points, rings)
-    indices, targets = _sources(sources, points, rings)
-    return _distance(method, scheme, points, rings, jnp.asarray(indices), targets)
+    marked, targets = _sources(sources, points, rings)
+    return _distance(method, scheme, points, rings, jnp.asarray(marked), targets)

@@ -96,6 +96,12 @@ def test_several_sources(ellipsoid):
     assert np.all(both <= np.minimum(one, two) + 1e-12)
     # Fronts mix near the bisector, where the circular wave undershoots (measured 0.0014).
     assert np.mean(np.minimum(one, two) - both) < 3e-3
+    # Index sources are a mask: their number does not change the shapes, so one compilation.
+    from lmm_jax._eikonal import _guarded_solve
+
+    compiled = _guarded_solve._cache_size()
+    lmm.distance(points, rings, list(range(7)))
+    assert _guarded_solve._cache_size() == compiled
 
 
 def test_source_points_on_the_surface(sphere4k, rng):

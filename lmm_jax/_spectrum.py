@@ -21,7 +21,7 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import _validate
-from ._matrices import RingMatrix, mass_matrix, stiffness_matrix
+from ._matrices import RingMatrix, check_symmetrize, mass_matrix, stiffness_matrix
 from ._rings import Rings
 
 __all__ = ["eigs"]
@@ -462,6 +462,7 @@ def eigs(
     points = _validate.kernel_points(points, rings)
     k = _validate.integer("k", k, 1, rings.n_points - 1)
     lumped = _validate.flag("lumped", lumped)
+    symmetrize = check_symmetrize(symmetrize)
     methods = ("auto", "dense", "sparse", "jax-dense", "jax-lobpcg")
     if method not in methods:
         raise ValueError(f"method must be one of {', '.join(map(repr, methods))}, got {method!r}")

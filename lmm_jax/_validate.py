@@ -187,13 +187,6 @@ def _bad_rows(a) -> np.ndarray:
     return ~np.isfinite(np.asarray(a)).reshape(a.shape[0], -1).all(axis=1)
 
 
-def _not_finite(a) -> np.ndarray | None:
-    """The rows of a concrete array ``a`` with a NaN or infinite entry, ``None`` if there are
-    none or ``a`` is traced (whose values cannot be inspected)."""
-    big = _magnitude(a)
-    return None if big is None or np.isfinite(big) else _bad_rows(a)
-
-
 def native(a):
     """``a`` in native byte order: JAX takes no other (big-endian arrays come from files)."""
     if isinstance(a, np.ndarray) and not a.dtype.isnative:
@@ -211,8 +204,9 @@ def point_field(name: str, values, n_points: int, dtype, *, finite: bool = True)
         raise ValueError(
             f"{name} must have one value per point, shape ({n_points}, ...), got {values.shape}"
         )
-    bad = _not_finite(native(values)) if finite else None
-    if bad is not None:
+    big = _magnitude(native(values)) if finite else None
+    if big is not None and not np.isfinite(big):
+        bad = _bad_rows(values)
         raise ValueError(
             f"{name} contains NaN or infinite values at {np.count_nonzero(bad)} points "
             f"(first: {_first_bad(bad)}); give every point a finite value"
@@ -225,5 +219,6 @@ def nan_unless_finite(x, *data):
     would give a finite wrong answer on NaN data that were traced (so not checked on entry),
     such as CG (it stops at once on a NaN residual and returns its start) or a dense ``eigh``
     (finite eigenvalues beside NaN ones). Checked once per solve, not per step."""
-    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in jax.tree_util.tree_leaves(data)]))
+    leaves = [a for a in jax.tree_util.tree_leaves(data) if jnp.issubdtype(a.dtype, jnp.inexact)]
+    ok = jnp.all(jnp.stack([jnp.all(jnp.isfinite(a)) for a in leaves]))  # not the index arrays
     return jax.tree_util.tree_map(lambda y: jnp.where(ok, y, jnp.nan), x)

@@ -112,14 +112,13 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
     else:
         first = rings.triangles[0, 0]  # a reduction over all edges kept XLA from fusing
         big = jnp.max(jnp.abs(points[first[1:]] - points[first[0]]))
-        exponent = jnp.frexp(jnp.where(big > 0, big, 1.0))[1]  # NaN / inf: 1, they stay
-        scale = jax.lax.stop_gradient(jnp.ldexp(jnp.ones((), points.dtype), exponent))
+        scale = power_of_two(big)
         inv = 1.0 / scale
         u1, u2 = (tuple(a * inv for a in e) for e in (e1, e2))  # exact: a power of two
     g11 = sum(a * a for a in u1)
     g12 = sum(a * b for a, b in zip(u1, u2, strict=True))
     g22 = sum(b * b for b in u2)
-    det = g11 * g22 - g12 * g12  # Gram determinant: |e1 x e2|^2 in any R^n
+    det = _gram_determinant(u1, u2, g11, g12)
     eps = jnp.finfo(points.dtype).eps
     # Written as "not degenerate", so that a NaN coordinate (traced, so not caught on entry)
     # makes its triangles NaN, not zero: NaN in, NaN out, never a finite wrong sum.
@@ -137,6 +136,24 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
         inv_root=jnp.where(valid, 1.0 / jnp.sqrt(det_safe), 0.0),
         valid=valid,
     )
+
+
+def _gram_determinant(u1: tuple, u2: tuple, g11: jax.Array, g12: jax.Array) -> jax.Array:
+    """``|e1 x e2|^2`` in any R^n, to a few eps of ``g11 g22``'s square root.
+
+    The textbook ``g11 g22 - g12^2`` cancels to an error of ``eps g11 g22``, so a sliver's
+    sine came out near ``sqrt(eps)`` instead of 0: a corner moved onto the middle of the
+    opposite edge (sine 6e-16) was not masked and got cotangents of 1e8, and the cotangents
+    of real slivers (cot 50) were off by 1e-11 in float64 and 7e-3 in float32 (now 1e-14 and
+    2e-5). Up to R^4 it is the sum of the squared 2 x 2 minors (Lagrange's identity), as
+    fast as the textbook form; beyond, where the minors grow as n^2, ``g11`` times the
+    squared part of ``e2`` orthogonal to ``e1``, which costs a division (7 times slower
+    at 100k points in R^3)."""
+    n = len(u1)
+    if n <= 4:
+        return sum((u1[a] * u2[b] - u1[b] * u2[a]) ** 2 for a in range(n) for b in range(a + 1, n))
+    along = g12 / jnp.where(g11 > 0, g11, 1.0)  # guarded: a padded slot has e1 = 0
+    return g11 * sum((b - along * a) ** 2 for a, b in zip(u1, u2, strict=True))
 
 
 @jax.jit
@@ -174,6 +191,13 @@ def triangle_geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
         ``points``; padded and degenerate triangles give exact zeros.
     """
     return _geometry(_validate.kernel_points(points, rings), rings)
+
+
+def power_of_two(x: jax.Array) -> jax.Array:
+    """A power of two within a factor 2 of ``x > 0``, a constant of the derivatives (1 where
+    ``x`` is 0, NaN or inf: NaN and inf then stay). Scaling by it is exact."""
+    exponent = jnp.frexp(jnp.where(x > 0, x, 1.0))[1]
+    return jax.lax.stop_gradient(jnp.ldexp(jnp.ones((), x.dtype), exponent))
 
 
 def safe_divide(num: jax.Array, den: jax.Array) -> jax.Array:

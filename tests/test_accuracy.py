@@ -195,6 +195,39 @@ def test_triangle_geometry(ico10):
     np.testing.assert_allclose(np.einsum("td,td->t", hat[:, 1], e[:, 1]), 0.0, atol=1e-10)
 
 
+@pytest.mark.parametrize("dim", [3, 5])
+def test_sliver_cotangents(ellipsoid, dim):
+    """Thin triangles (cotangents up to 93 here) in float32, against float64 from the same
+    edges: within 200 eps (1 + |cot|), in R^3 (the 2 x 2 minors) and R^5 (the projection). The
+    textbook Gram determinant g11 g22 - g12^2 was 1818 eps (1 + |cot|) off, in both."""
+    points, _ = ellipsoid
+    x = points @ np.linalg.qr(np.random.default_rng(5).normal(size=(dim, 3)))[0].T
+    rings = lmm.build_rings(x)
+    geo = lmm.triangle_geometry(x.astype(np.float32), rings)
+    valid = np.asarray(geo.valid)
+    e = np.asarray(lmm.triangle_geometry(x.astype(np.float32).astype(np.float64), rings).edges)
+    a, b = e[valid, 0], e[valid, 1]
+    dot = lambda u, v: np.einsum("td,td->t", u, v)  # noqa: E731
+    root = np.sqrt(dot(a, a) * dot(b, b) - dot(a, b) ** 2)
+    cot = np.stack([dot(a, b), dot(a, a - b), dot(b, b - a)], -1) / root[:, None]
+    assert np.abs(cot).max() > 50, "the cloud should have slivers"
+    err = np.abs(np.asarray(geo.cot)[valid] - cot) / (1 + np.abs(cot))
+    assert err.max() < 200 * np.finfo(np.float32).eps
+
+
+def test_corner_on_the_opposite_edge_is_masked(ellipsoid):
+    """A ring triangle's corner moved onto the middle of its opposite edge (sine 6e-16) is
+    degenerate: masked, not given cotangents of 1e8 from the determinant's rounding."""
+    points, rings = ellipsoid
+    i, j, k = np.asarray(rings.triangles[0, 0])
+    moved = points.copy()
+    moved[k] = 0.5 * (moved[i] + moved[j])
+    assert not bool(lmm.triangle_geometry(moved, rings).valid[0, 0])
+    before = np.abs(np.asarray(lmm.stiffness_matrix(points, rings, "elements").offdiag)).max()
+    after = np.abs(np.asarray(lmm.stiffness_matrix(moved, rings, "elements").offdiag)).max()
+    assert after < 10 * before
+
+
 def test_cylinder_grid_tiles_exactly():
     """A grid on a curved surface with boundary: its cells are planar and cyclic, every ring of a
     cell must decide it alike, and the boundary rows must come out open."""

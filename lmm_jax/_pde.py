@@ -8,6 +8,7 @@ implicit (one more solve with the same operator), never an unrolled iteration.
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import jax
@@ -16,7 +17,8 @@ import numpy as np
 from jax.scipy.sparse.linalg import cg
 
 from . import _validate
-from ._matrices import check_symmetrize, mass_matrix, stiffness_matrix
+from ._geometry import power_of_two
+from ._matrices import RingMatrix, check_symmetrize, mass_matrix, stiffness_matrix
 from ._rings import Rings
 
 __all__ = ["poisson", "heat"]
@@ -45,6 +47,20 @@ def _gauge(s, m, like):
         return sigma * (w * (jnp.dot(w, x) / jnp.where(ww > 0, ww, 1.0)) + isolated * x)
 
     return w, mean, gauge
+
+
+def _in_mass_units(m: RingMatrix) -> tuple[RingMatrix, jax.Array]:
+    """``M / unit`` and ``unit``, a power of two near M's largest diagonal entry.
+
+    Conjugate gradients in M's own units overflowed at large coordinates: the residual
+    scales with M (length^2), so the quadratic forms do as length^4 in Poisson and length^6
+    in heat, and float32 gave Poisson all zeros and heat all NaN from edges of about 1e9 and
+    1e7 (float64 heat from 1e59). Dividing by a power of two is exact: Poisson gives the
+    same bits wherever the old form did not overflow."""
+    unit = power_of_two(jnp.max(m.diagonal))
+    inv = 1.0 / unit
+    offdiag = None if m.offdiag is None else m.offdiag * inv
+    return dataclasses.replace(m, diagonal=m.diagonal * inv, offdiag=offdiag), unit
 
 
 def _check_solver(tol: float | None, maxiter: int | None, dtype) -> float:
@@ -108,7 +124,7 @@ def poisson(
 @functools.partial(jax.jit, static_argnums=(3, 4, 5, 6))
 def _poisson(points, rings, f, lumped, symmetrize, tol, maxiter):
     s = stiffness_matrix(points, rings, symmetrize)
-    m = mass_matrix(points, rings, lumped=lumped)
+    m, unit = _in_mass_units(mass_matrix(points, rings, lumped=lumped))
     w, mean, gauge = _gauge(s, m, f)
     rhs = m @ f - w * mean(f)
 
@@ -116,7 +132,7 @@ def _poisson(points, rings, f, lumped, symmetrize, tol, maxiter):
         return s @ u + gauge(u)
 
     u, _ = cg(operator, rhs, tol=tol, maxiter=maxiter)
-    return _validate.nan_unless_finite(u, s, m, f)
+    return _validate.nan_unless_finite(u * unit, s, m, f)
 
 
 def heat(
@@ -134,12 +150,14 @@ def heat(
     """Heat flow ``du/dt = Delta u`` by implicit Euler: ``(M + dt S) u_{n+1} = M u_n``.
 
     The flow keeps the mean ``c = (1^T M u0) / (1^T M 1)`` and takes the rest, ``v = u - c``
-    (of zero ``M``-mean), to zero. Each step solves for ``v`` with ``(M + dt S)`` scaled by
-    ``1 / (1 + dt)`` and the term of :func:`poisson` added to ``S``, which vanishes on the
-    solution: the operator then stays positive definite and of bounded scale however large
-    ``dt``, so a long time gives the mean (``M + dt S`` alone lost ``M`` in rounding from
-    ``dt`` ~ 1e16 on and gave constants off the mean, then NaN). Same solution otherwise; a
-    point whose ring has no area is decoupled and takes the mean.
+    (of zero ``M``-mean), to zero. Each step solves for ``v`` with ``(M + dt S)`` in ``M``'s
+    units (over a power of two near its largest diagonal entry, ``unit``), scaled by
+    ``1 / (1 + dt / unit)``, and with the term of :func:`poisson` added to ``S``, which
+    vanishes on the solution: the operator then stays positive definite and of order one
+    whatever ``dt`` and the coordinates' scale, so a long time gives the mean (``M + dt S``
+    alone lost ``M`` in rounding from ``dt`` ~ 1e16 on and gave constants off the mean, then
+    NaN; in ``M``'s own units CG overflowed at large coordinates). Same solution otherwise;
+    a point whose ring has no area is decoupled and takes the mean.
 
     Args:
         points: ``(N, n)`` float.
@@ -175,10 +193,14 @@ def heat(
 @functools.partial(jax.jit, static_argnums=(4, 5, 6, 7, 8))
 def _heat(points, rings, u0, t, steps, lumped, symmetrize, tol, maxiter):
     s = stiffness_matrix(points, rings, symmetrize)
-    m = mass_matrix(points, rings, lumped=lumped)
+    m, unit = _in_mass_units(mass_matrix(points, rings, lumped=lumped))
     _, mean, gauge = _gauge(s, m, u0)
-    dt = t / steps
-    a, b = 1.0 / (1.0 + dt), dt / (1.0 + dt)  # (M + dt S) / (1 + dt) = a M + b S
+    # (M + dt S) / unit / (1 + tau) = a M / unit + b S with tau = dt / unit, the step in M's
+    # units: both terms of the operator are then of order one, whatever the coordinates' scale.
+    # Scaled by 1 / (1 + dt) instead, a cloud of side 100 in float32 was 8e-4 off at t = 0.05
+    # (CG started far from the solution, v / a), now 7e-5; at side 1e4, 1e-7.
+    tau = t / steps / unit
+    a, b = 1.0 / (1.0 + tau), tau / (1.0 + tau)
 
     def operator(x):
         return a * (m @ x) + b * (s @ x + gauge(x))

@@ -55,17 +55,34 @@ def test_heat_tends_to_the_mean(ellipsoid):
     assert np.abs(u10 - mean).max() < 0.1 * np.abs(u0 - mean).max()
 
 
-def test_scale_covariance_and_collapsed_rings(ellipsoid):
-    """Poisson scales as length^2 (S is scale-free, M scales as length^2). Its rank-one term
-    was of M's scale: |u| came out 45 times too large at coordinates of 1e17, NaN at 1e20. A
-    ring collapsed onto its centre leaves zero rows in S and M: the values were finite but
-    every gradient entry NaN (the adjoint solve of a singular system)."""
+@pytest.mark.parametrize(
+    "dtype, scale",
+    [(np.float64, 1e-8), (np.float64, 1e17), (np.float64, 1e30), (np.float64, 1e60)]
+    + [(np.float32, 1e-3), (np.float32, 1e8), (np.float32, 1e10)],
+)
+def test_scale_covariance(ellipsoid, dtype, scale):
+    """Poisson scales as length^2 (S is scale-free, M scales as length^2), heat keeps its
+    values when time scales as length^2. Poisson's rank-one term was of M's scale: |u| came
+    out 45 times too large at coordinates of 1e17, NaN at 1e20. CG in M's units overflowed:
+    in float32 Poisson gave zeros at 1e10 and heat NaN at 1e8, in float64 heat NaN at 1e60."""
     points, rings = ellipsoid
     f = np.cos(2 * points[:, 0]) + points[:, 2]
-    unit = np.asarray(lmm.poisson(points, rings, f))
-    for scale in (1e-8, 1e17, 1e30):
-        u = np.asarray(lmm.poisson(points * scale, rings, f)) / scale**2
-        np.testing.assert_allclose(u, unit, atol=1e-8 * np.abs(unit).max(), err_msg=str(scale))
+    p, g = (points * scale).astype(dtype), f.astype(dtype)
+    rtol = 1e-8 if dtype == np.float64 else 1e-4
+    for name, unit, scaled in [
+        ("poisson", lmm.poisson(points, rings, f), lmm.poisson(p, rings, g) / scale**2),
+        ("heat", lmm.heat(points, rings, f, 0.05), lmm.heat(p, rings, g, 0.05 * scale**2)),
+        ("heat, t fixed", lmm.heat(points, rings, f, 0.05 / scale**2), lmm.heat(p, rings, g, 0.05)),
+    ]:
+        unit = np.asarray(unit)
+        np.testing.assert_allclose(scaled, unit, atol=rtol * np.abs(unit).max(), err_msg=name)
+
+
+def test_collapsed_rings(ellipsoid):
+    """A ring collapsed onto its centre leaves zero rows in S and M: the values were finite
+    but every gradient entry NaN (the adjoint solve of a singular system)."""
+    points, rings = ellipsoid
+    f = np.cos(2 * points[:, 0]) + points[:, 2]
     i = 5
     ring = np.asarray(rings.neighbors)[i][np.asarray(rings.neighbor_mask)[i]]
     collapsed = jnp.asarray(points).at[ring].set(points[i])

@@ -33,7 +33,10 @@ the plane: every circumdisk of a ring triangle lies inside the disk of radius ``
 yet certain are redone with twice as many, up to ``k_max``; a ring is recomputed only if a new
 neighbour can change it (its image lies beyond the ring, or in the gap of an open ring), with the
 earlier candidates along that neighbour's direction, so the result is the ring of all ``k_max``
-neighbours at once. Points that stay open are the boundary.
+neighbours at once. With the default ``k_max``, rings open although closed rings list them with
+triangles reaching beyond their ``k_max`` nearest points (an open ring is a boundary only if its
+gap is empty) get one more doubling, and keep it where it certifies them closed. Points that
+stay open are the boundary.
 
 Narrow gaps (R^3). Where two faces of the surface come closer than the sampling (touching
 feet, an arm against the body), first rings join them. After the rings are oriented, the two
@@ -1406,6 +1409,35 @@ def _adaptive_rings(
         r_out = d2[:, kk + 1] if kk + 1 < q else np.full(rows.size, np.inf)
 
 
+def _contradicted(pts, ring: list, find, k_max) -> np.ndarray:
+    """The open rings that closed rings contradict: the points that closed rings list with a
+    triangle whose other corners lie beyond their ``k_max`` nearest points. An open ring at
+    ``k_max`` is a boundary only if its gap is empty, and those corners show it is not."""
+    verts, count, is_open = ring[0], ring[1], ring[2]
+    rows = np.flatnonzero(is_open & (count > 0))
+    if rows.size == 0:
+        return rows
+    who, corners = _listed_in_closed_rings(verts, count, is_open, rows)
+    d, _ = find(_rows(pts, rows), min(k_max + 1, len(pts)))
+    beyond = np.linalg.norm(pts[corners] - pts[rows[who]], axis=1) > d[who, -1]
+    return rows[np.unique(who[beyond])]
+
+
+def _listed_in_closed_rings(verts, count, is_open, rows):
+    """Where the points ``rows`` are vertices of closed rings: for each time one is, its index
+    into ``rows`` (three times) and the corners of the two ring triangles there (the centre,
+    the vertex before and the one after)."""
+    where = np.full(len(count), -1, np.int64)
+    where[rows] = np.arange(rows.size)
+    width = verts.shape[1]
+    listed = np.arange(width) < np.where(is_open, 0, count)[:, None]
+    centre, pos = np.nonzero(listed & (_rows(where, np.maximum(verts, 0)) >= 0))
+    at, c = centre * width, count[centre]
+    who = where[verts.take(at + pos)]
+    corners = [centre, verts.take(at + (pos - 1) % c), verts.take(at + (pos + 1) % c)]
+    return np.tile(who, 3), np.concatenate(corners)
+
+
 def _replace_rows(ring: list, rows: np.ndarray, out, keep: np.ndarray) -> np.ndarray:
     """Put the recomputed rings ``out`` of ``rows`` where ``keep`` into ``ring`` (in place: the
     list of per-point arrays from :func:`_adaptive_rings`); returns the rows replaced."""
@@ -1777,7 +1809,10 @@ def build_rings(
             all the others has no plane: the 12 vertices of an icosahedron, or a cube's 8,
             came out with nearly every ring open and 41% or 67% of the area missing; with
             ``N // 2`` both come out exact.)
-        k_max: cap of the adaptive K; default ``min(96, N - 1)``.
+        k_max: cap of the adaptive K; default ``min(96, N - 1)``, where the rings it leaves
+            open although closed rings list them with triangles reaching beyond their 96
+            nearest points (the edge of a cluster denser than its surroundings) get one more
+            doubling, and keep it where it certifies them closed.
         normals: optional ``(N, 3)`` normals of a cloud in R^3 (e.g. from a scanner, or a mesh's
             vertex normals), used for the tangent planes instead of the PCA estimate (eq. 1);
             their length is ignored. Where a part of the surface is thinner than the sampling,
@@ -1817,6 +1852,7 @@ def build_rings(
     n_pts, dim = pts.shape
     separate_gaps = _validate.flag("separate_gaps", separate_gaps)
     verbose = _validate.flag("verbose", verbose)
+    k_max_default = k_max is None
     if k is None:
         k_max = (
             min(_K_MAX, n_pts - 1)
@@ -1881,9 +1917,9 @@ def build_rings(
         given = _validate.host_normals(normals, pts.shape)[order]
         frames = _normal_frames(given)
 
-    def rebuild(todo, facing=None, cos_min=_FACING, exterior=False):
+    def rebuild(todo, facing=None, cos_min=_FACING, exterior=False, cap=k_max):
         return _adaptive_rings(
-            pts, frames, find, dist, idx, todo, k0, k_max, order, verbose, facing, cos_min, exterior
+            pts, frames, find, dist, idx, todo, k0, cap, order, verbose, facing, cos_min, exterior
         )
 
     ring = list(rebuild(np.arange(n_pts)))
@@ -1894,6 +1930,14 @@ def build_rings(
         retried = _repair_with_normals(pts, given, frames, idx[:, : kp + 1], ring, rebuild)
         tips = _close_tips(pts, frames, ring, near, np.flatnonzero(ring[2]), rebuild)
         retried[tips] |= REPAIR_NEIGHBOR_FRAME
+    if k is None and k_max_default and k_max < n_pts - 1:
+        # Open rings that closed rings contradict get one more doubling of K, kept where it
+        # certifies them closed. Not the closed rings left uncertain: on a pancake thinner
+        # than its sampling more of them then reached the far face (area +0.93%, not +0.62%).
+        redo = _contradicted(pts, ring, find, k_max)
+        if redo.size:
+            out = rebuild(redo, cap=min(2 * k_max, n_pts - 1))
+            _replace_rows(ring, redo, out, out[4] & ~out[2])
 
     ray_votes = _RayVotes(pts)
 

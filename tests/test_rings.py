@@ -116,6 +116,21 @@ def test_adaptive_k_grows_only_where_needed():
     assert np.all(np.asarray(fixed.k) == 20)
 
 
+def test_a_dense_cluster_stays_closed():
+    """100 points within 0.03 on a unit sphere sampled every 0.056: at K = 96 the rings at the
+    cluster's edge saw only cluster points and stayed open, unflagged, so the closed sphere had
+    5 boundary points and no volume. With the default k_max they get one more doubling."""
+    sphere = lmm.random_sphere(4000, seed=3)
+    cluster = sphere[0] + 0.01 * np.random.default_rng(8).normal(size=(100, 3))
+    points = np.concatenate([sphere, cluster / np.linalg.norm(cluster, axis=1, keepdims=True)])
+    rings = lmm.build_rings(points)
+    assert rings.n_boundary == 0 and int(np.asarray(rings.k).max()) == 192
+    alone = float(lmm.area(sphere, lmm.build_rings(sphere)))
+    assert abs(float(lmm.area(points, rings)) / alone - 1) < 1e-3
+    assert abs(float(lmm.volume(points, rings)) / (4 * np.pi / 3) - 1) < 0.005
+    assert int(np.asarray(lmm.build_rings(points, k_max=96).k).max()) == 96  # a given cap holds
+
+
 @pytest.mark.parametrize("name", ["spot", "noisy sheet", "pancake", "hemisphere"])
 def test_adaptive_rings_equal_those_from_all_neighbours_at_once(name):
     # A certified ring cannot change with more neighbours, and the rounds that grow K offer
@@ -131,7 +146,7 @@ def test_adaptive_rings_equal_those_from_all_neighbours_at_once(name):
         "pancake": lambda: lmm.random_ellipsoid(4000, axes=(1, 0.7, 0.05), seed=3),
         "hemisphere": lambda: lmm.random_hemisphere(3000, seed=0),
     }[name]()
-    adaptive = lmm.build_rings(points)
+    adaptive = lmm.build_rings(points, k_max=96)
     at_once = lmm.build_rings(points, k=96, k_pca=12)
     assert adaptive.stats()["k_max"] == 96 and adaptive.stats()["k_mean"] < 40
 

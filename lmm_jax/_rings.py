@@ -98,6 +98,7 @@ REPAIR_NEIGHBOR_FRAME = 128  # open or uncertain in its plane, closed in one fro
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
 _TIE_TOL = 1e-9  # relative tolerance of the incircle test that counts as a tie
+_REACH_TOL = 1e-6  # a point this close (relative) to a ring's reach can tie with it
 # Neighbours whose directions from the centre differ by less are treated as one ray (only the
 # nearest can connect). Rounding alone would need 1e-9; 0.01 rad also keeps out of the rings the
 # slivers with a near-zero angle at the centre, e.g. along the tilted boundary row of a cylinder
@@ -1343,7 +1344,12 @@ def _adaptive_rings(
                 tie[block] |= p[3]
                 on_normal[block] |= p[4]
                 start += len(p[0])
-        certified[rows] = reach[rows] <= r_out
+        # Strictly inside, by a margin far above the tie tolerance: a left-out point at r_out
+        # diametrically opposite the centre lies on the circle of a triangle of diameter
+        # r_out, a tie that can change the ring. On a grid of 1 x 4 cells, 12 neighbours gave
+        # rings of reach sqrt(17) with the 13th point at sqrt(17): certified, they missed a
+        # triangle, and the area came out 16% low.
+        certified[rows] = reach[rows] < r_out * (1 - _REACH_TOL)
         k_used[rows] = kk
         redo = rows[~certified[rows]]
         if verbose:
@@ -1365,7 +1371,7 @@ def _adaptive_rings(
         # distances (symmetric meshes, grids) differently, which would skip or repeat them.
         cand, d_cand = i2[:, 1 : kk + 1], d2[:, 1 : kk + 1]
         earlier = d_cand < bound[rows, None]  # a prefix of each row: the query sorts by distance
-        near = ~earlier & (d_cand < reach[rows, None])
+        near = ~earlier & (d_cand < reach[rows, None] * (1 + _REACH_TOL))
         tie_row, tie_col = np.nonzero(d_cand == bound[rows, None])  # may be in the ring
         member = (cand[tie_row, tie_col, None] == ring_now[tie_row]).any(axis=1)
         near[tie_row[member], tie_col[member]] = False

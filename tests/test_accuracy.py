@@ -99,6 +99,18 @@ def test_planar_grid_area(dim):
     assert float(lmm.area(points, rings)) == pytest.approx(1.0, abs=1e-12)
 
 
+@pytest.mark.parametrize("aspect", [4, 5])
+def test_grid_of_long_cells_tiles_exactly(aspect):
+    """Cells of 1 x 4: the 12 nearest points give rings whose widest triangle circle has the
+    13th point on it (diameter sqrt(17) = its distance), a tie; certified, those rings missed a
+    triangle and the area came out 16% low (31% with 1 x 5 cells), with nothing flagged."""
+    x, y = np.meshgrid(np.arange(100.0), aspect * np.arange(40.0), indexing="ij")
+    points = np.stack([x.ravel(), y.ravel(), np.zeros(x.size)], axis=1)
+    rings = lmm.build_rings(points)
+    assert rings.n_boundary == 2 * (100 + 40) - 4
+    assert float(lmm.area(points, rings)) == pytest.approx(99 * 39 * aspect, rel=1e-12)
+
+
 def test_sphere_in_r10_equals_r3(ico10):
     points, rings = ico10
     high = lmm.embed(points, 10, seed=3)

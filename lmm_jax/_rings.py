@@ -23,7 +23,10 @@ Ties. Cocircular neighbours (regular grids) make the Delaunay choice ambiguous a
 rounding, make neighbouring rings disagree, which leaves holes and double cover. A tie within a
 relative tolerance is decided by a symbolic perturbation shared by the whole cloud: the point of
 highest global index among the four is lowered on the lifting paraboloid, so every ring that
-contains the quadrilateral picks the diagonal through that point.
+contains the quadrilateral picks the diagonal through that point. Cells that are only nearly
+cocircular (a grid on a surface that twists) can still be split differently by the planes of
+their rings; those that are nearly flat are then split alike afterwards, by a rule measured in
+R^n (see :func:`_agree_on_diagonals`).
 
 Adaptive K. A ring computed from the K nearest neighbours is certain when no neighbour left out
 can change it: those are at least ``r_out`` away, so their images lie within ``1 / r_out`` of the
@@ -86,7 +89,7 @@ __all__ = [
 ]
 
 # Bits of ``Rings.repairs``.
-REPAIR_TIE = 1  # a cocircular tie in the ring was decided by the global rule
+REPAIR_TIE = 1  # a cocircular tie, or a nearly cocircular cell, decided by a rule rings share
 REPAIR_UNCERTIFIED = 2  # not certified at the largest K: a farther point could change the ring
 REPAIR_ORIENTATION = 4  # lists a shared triangle against a neighbour (non-orientable or folded)
 REPAIR_ON_NORMAL = 8  # a neighbour that projects onto the centre was left out of the ring
@@ -99,6 +102,13 @@ _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampl
 _K_MAX = 96
 _TIE_TOL = 1e-9  # relative tolerance of the incircle test that counts as a tie
 _REACH_TOL = 1e-6  # a point this close (relative) to a ring's reach can tie with it
+# A cell that rings split differently is split alike where its two diagonals' opposite angle
+# sums differ by less than _DIAGONAL_TOL and it folds by less than _FOLD about either (radians).
+# Measured on the split cells: grids on twisting surfaces differ by at most 5e-4 and fold by
+# 0.07; the vertices of spot and cheburashka and random clouds differ by 0.03-1.4 and fold
+# by up to 3 (on cheburashka, deciding all within 0.2 and 0.5 put the eigenvalues 23% off).
+_DIAGONAL_TOL = 0.02
+_FOLD = 0.2
 # Neighbours whose directions from the centre differ by less are treated as one ray (only the
 # nearest can connect). Rounding alone would need 1e-9; 0.01 rad also keeps out of the rings the
 # slivers with a near-zero angle at the centre, e.g. along the tilted boundary row of a cylinder
@@ -1444,6 +1454,172 @@ def _listed_in_closed_rings(verts, count, is_open, rows):
     return np.tile(who, 3), np.concatenate(corners)
 
 
+def _fold(p, q, x, y):
+    """How far the triangles ``(p, q, x)`` and ``(p, q, y)`` fold about their edge ``p q``
+    (rows of points in R^n): pi minus the angle between ``x`` and ``y`` seen along it."""
+    e = q - p
+    e = e / np.maximum(np.linalg.norm(e, axis=1, keepdims=True), 1e-300)
+    u, v = x - p, y - p
+    u = u - np.einsum("md,md->m", u, e)[:, None] * e
+    v = v - np.einsum("md,md->m", v, e)[:, None] * e
+    return np.pi - _angle(u, np.zeros_like(u), v)
+
+
+def _angle(p, q, r):
+    """The angles at ``q`` between ``p - q`` and ``r - q`` (rows of points in R^n)."""
+    u, v = p - q, r - q
+    dot = np.einsum("md,md->m", u, v)
+    cross2 = np.einsum("md,md->m", u, u) * np.einsum("md,md->m", v, v) - dot * dot
+    return np.arctan2(np.sqrt(np.maximum(cross2, 0.0)), dot)
+
+
+def _slot(verts, count, ring, vert):
+    """The slot of ``vert`` in each ``ring`` (rows of ring vertex lists), -1 where absent."""
+    hit = (_rows(verts, ring) == vert[:, None]) & (np.arange(verts.shape[1]) < count[ring, None])
+    return np.where(hit.any(axis=1), hit.argmax(axis=1), -1)
+
+
+def _adjacent(verts, count, is_open, ring, x, y):
+    """Whether ``x`` and ``y`` are consecutive in each ``ring`` (not across an open ring's
+    gap), and their slots."""
+    px, py = _slot(verts, count, ring, x), _slot(verts, count, ring, y)
+    c = np.maximum(count[ring], 1)
+    step = (px - py) % c
+    ok = (px >= 0) & (py >= 0) & ((step == 1) | (step == c - 1))
+    return ok & ~(is_open[ring] & (np.abs(px - py) != 1)), px, py
+
+
+def _split_quadrilaterals(verts, count, is_open, rows):
+    """The quadrilaterals that the rings ``rows`` and their neighbours split differently:
+    ``(M, 4)`` of ``i, j, a, b``, diagonals ``i j`` and ``a b``, each once.
+
+    A ring triangle ``(c, u, w)`` must be listed by ring ``u`` too. Where ring ``u`` lists
+    ``c`` but not ``w``, it split the quadrilateral ``c, u, j, w`` by ``c j`` instead of
+    ``u w``, ``j`` the vertex beside ``c`` in ring ``u`` that ring ``w`` lists. Tested slot
+    by slot: the ring of the vertex at slot ``s`` must list those at ``s - 1`` and ``s + 1``
+    (where they make triangles with it)."""
+    width = int(count.max(initial=0))
+    # Slot-major, so that the ring of each u is a column and the test runs along rows.
+    lists = np.ascontiguousarray(verts[:, :width].T, dtype=np.int32)
+    lists[np.arange(width)[:, None] >= count] = -1
+
+    def unlisted(rows):  # the triangles (c, u, w) of the rings ``rows`` that ring u lacks
+        n, opened, found = count[rows], is_open[rows], []
+        for s in range(width):
+            at_s = (n >= 3) & (s < n)
+            c, n_c, open_c = rows[at_s], n[at_s], opened[at_s]
+            u = lists[s, c]
+            ring_u = _coords_at(lists, u)
+            for side in (1, -1):  # the triangles (c, u, next) and (c, previous, u)
+                t = s + side
+                w = lists.reshape(-1)[t % n_c * lists.shape[1] + c]
+                listed = ring_u[0] == w
+                for row in ring_u[1:]:
+                    listed |= row == w
+                bad = ~listed & (~open_c | ((t >= 0) & (t < n_c)))
+                found.append(np.stack([c[bad], u[bad], w[bad]], 1))
+        return np.concatenate(found)
+
+    c, u, w = unlisted(rows).T
+    at_c = _slot(verts, count, u, c)
+    c, u, w, at_c = c[at_c >= 0], u[at_c >= 0], w[at_c >= 0], at_c[at_c >= 0]
+    n_u, found = count[u], []
+    for step in (-1, 1):
+        at = at_c + step
+        inside = ((at >= 0) & (at < n_u)) | ~is_open[u]
+        j = verts[u, at % np.maximum(n_u, 1)]
+        good = inside & (j != w) & (_slot(verts, count, w, j) >= 0)
+        found.append(np.stack([c[good], j[good], u[good], w[good]], 1))
+    quads = np.concatenate(found)
+    # One quadrilateral is found from several of its rings: once, by its two diagonals.
+    d1, d2 = np.sort(quads[:, :2], axis=1), np.sort(quads[:, 2:], axis=1)
+    first = d1[:, :1] < d2[:, :1]
+    quads = np.concatenate([np.where(first, d1, d2), np.where(first, d2, d1)], axis=1)
+    return np.unique(quads, axis=0)
+
+
+def _agree_on_diagonals(pts, ring: list, priority, rows) -> np.ndarray:
+    """Make the rings agree on the diagonal of each nearly flat, nearly cocircular
+    quadrilateral that they split differently (see :func:`_split_quadrilaterals`, over the
+    rings ``rows``), in place on ``ring``; returns the rows changed.
+
+    Each ring decides the Delaunay diagonal of a quadrilateral in its own plane. Where its
+    four points are not quite cocircular (a regular grid on a surface that twists: a height
+    map, a Mobius strip) the planes of its four rings can decide differently, and the rings
+    then leave holes and double cover with nothing flagged: a height map on a 40 x 40 grid
+    lost 1.25% of its area, a 200 x 21 Mobius strip grid 24%. One rule seen alike by all
+    four rings decides instead: the diagonal whose two opposite angles, measured in R^n, sum
+    to less, and the highest priority at a tie. Only where the sums differ by less than
+    ``_DIAGONAL_TOL`` and the quadrilateral folds by less than ``_FOLD`` about either
+    diagonal: both diagonals are then nearly as good, and the quadrilateral is convex in
+    every ring's plane.
+    """
+    verts, count, is_open = ring[0], ring[1], ring[2]
+    i, j, a, b = _split_quadrilaterals(verts, count, is_open, rows).T
+    if i.size == 0:
+        return i
+    sum_ij = _angle(pts[i], pts[a], pts[j]) + _angle(pts[i], pts[b], pts[j])
+    sum_ab = _angle(pts[a], pts[i], pts[b]) + _angle(pts[a], pts[j], pts[b])
+    flat = _fold(pts[i], pts[j], pts[a], pts[b]) < _FOLD
+    flat &= _fold(pts[a], pts[b], pts[i], pts[j]) < _FOLD
+    near = flat & (np.abs(sum_ij - sum_ab) < _DIAGONAL_TOL)
+    tie = np.abs(sum_ij - sum_ab) <= _TIE_TOL * (sum_ij + sum_ab)
+    top = np.maximum(priority[i], priority[j]) > np.maximum(priority[a], priority[b])
+    keep_ij = np.where(tie, top, sum_ij < sum_ab)[near]
+    i, j, a, b = i[near], j[near], a[near], b[near]
+    # Diagonal (p, q) kept, (x, y) dropped: p lists q between x and y, x lists p, q together.
+    p, q = np.where(keep_ij, i, a), np.where(keep_ij, j, b)
+    x, y = np.where(keep_ij, a, i), np.where(keep_ij, b, j)
+    inserts, removals = [], []
+    for centre, other in ((p, q), (q, p)):
+        adj, px, py = _adjacent(verts, count, is_open, centre, x, y)
+        adj &= _slot(verts, count, centre, other) < 0
+        inserts.append((centre[adj], other[adj], px[adj], py[adj]))
+    for centre, other in ((x, y), (y, x)):
+        at = _slot(verts, count, centre, other)
+        gone = (at >= 0) & _adjacent(verts, count, is_open, centre, p, other)[0]
+        gone &= _adjacent(verts, count, is_open, centre, q, other)[0]
+        removals.append((centre[gone], at[gone]))
+    return _edit_rings(ring, inserts, removals)
+
+
+def _edit_rings(ring: list, inserts, removals) -> np.ndarray:
+    """Insert vertices between consecutive ones and remove others, in place on ``ring``:
+    ``inserts`` of ``(rows, vertex, slot, slot)``, ``removals`` of ``(rows, slot)``. Returns
+    the rows changed, which get the tie flag (decided by a rule that all rings share)."""
+    changed = np.unique(np.concatenate([r for r, *_ in inserts] + [r for r, _ in removals]))
+    if changed.size == 0:
+        return changed
+    verts, count = ring[0], ring[1]
+    local = functools.partial(np.searchsorted, changed)
+    old = verts[changed]
+    row, pos = np.nonzero(np.arange(old.shape[1]) < count[changed, None])
+    dead = np.zeros(old.shape, bool)
+    for r, at in removals:
+        dead[local(r), at] = True
+    keep = ~dead[row, pos]
+    rows, keys, vals = [row[keep]], [2 * pos[keep]], [old[row, pos][keep]]
+    for r, v, at_x, at_y in inserts:
+        after = np.where(np.abs(at_x - at_y) == 1, np.minimum(at_x, at_y), count[r] - 1)
+        rows.append(local(r))
+        keys.append(2 * after + 1)
+        vals.append(v)
+    rows, keys, vals = map(np.concatenate, (rows, keys, vals))
+    order = np.lexsort((keys, rows))
+    rows, vals = rows[order], vals[order]
+    new_count = np.bincount(rows, minlength=changed.size)
+    start = np.r_[0, np.cumsum(new_count)[:-1]]
+    new = np.full((changed.size, max(int(new_count.max()), 1)), -1, verts.dtype)
+    new[rows, np.arange(rows.size) - start[rows]] = vals
+    if new.shape[1] > verts.shape[1]:
+        ring[0] = np.pad(verts, ((0, 0), (0, new.shape[1] - verts.shape[1])), constant_values=-1)
+    ring[0][changed] = -1
+    ring[0][changed, : new.shape[1]] = new
+    count[changed] = new_count
+    ring[3][changed] = True
+    return changed
+
+
 def _replace_rows(ring: list, rows: np.ndarray, out, keep: np.ndarray) -> np.ndarray:
     """Put the recomputed rings ``out`` of ``rows`` where ``keep`` into ``ring`` (in place: the
     list of per-point arrays from :func:`_adaptive_rings`); returns the rows replaced."""
@@ -1944,6 +2120,14 @@ def build_rings(
         if redo.size:
             out = rebuild(redo, cap=min(2 * k_max, n_pts - 1))
             _replace_rows(ring, redo, out, out[4] & ~out[2])
+
+    rows = np.arange(n_pts)
+    for _ in range(3):  # then only where rings changed: their neighbours' quadrilaterals
+        changed = _agree_on_diagonals(pts, ring, order, rows)
+        if changed.size == 0:
+            break
+        rows = np.unique(np.concatenate([changed, ring[0][changed].ravel()]))
+        rows = rows[rows >= 0]
 
     ray_votes = _RayVotes(pts)
 

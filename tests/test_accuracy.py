@@ -111,6 +111,75 @@ def test_grid_of_long_cells_tiles_exactly(aspect):
     assert float(lmm.area(points, rings)) == pytest.approx(99 * 39 * aspect, rel=1e-12)
 
 
+def test_height_map_grid_area():
+    """z = 0.05 sin(2 pi x) sin(2 pi y) on a 40 x 40 grid: its cells are nearly cocircular, and
+    neighbouring rings split some of them by different diagonals in their own planes: the
+    area came out 1.25% low (0.60% on 100 x 100), with nothing flagged."""
+    t = np.linspace(0.0, 1.0, 40)
+    x, y = (a.ravel() for a in np.meshgrid(t, t, indexing="ij"))
+    points = np.c_[x, y, 0.05 * np.sin(2 * np.pi * x) * np.sin(2 * np.pi * y)]
+    s = np.linspace(0.0, 1.0, 801)
+    gx, gy = np.meshgrid(s, s, indexing="ij")
+    slope2 = (np.cos(2 * np.pi * gx) * np.sin(2 * np.pi * gy)) ** 2
+    slope2 += (np.sin(2 * np.pi * gx) * np.cos(2 * np.pi * gy)) ** 2
+    exact = np.trapezoid(np.trapezoid(np.sqrt(1 + (0.1 * np.pi) ** 2 * slope2), s), s)
+    rings = lmm.build_rings(points)
+    assert rings.n_boundary == 4 * 39
+    assert float(lmm.area(points, rings)) == pytest.approx(exact, rel=2e-4)
+
+
+def test_twisted_grids_area():
+    """Regular (u, v) grids on a Mobius strip (200 x 21, R^3) and a Klein bottle (120 x 40,
+    R^4): nearly cocircular cells split differently by neighbouring rings lost 24% and 26% of
+    the area. The Klein bottle is not orientable: its rings are flagged."""
+    w = 0.3
+    u, v = (
+        a.ravel()
+        for a in np.meshgrid(
+            np.arange(200) / 200 * 2 * np.pi, np.linspace(-w, w, 21), indexing="ij"
+        )
+    )
+    strip = np.stack(
+        [
+            (1 + v * np.cos(u / 2)) * np.cos(u),
+            (1 + v * np.cos(u / 2)) * np.sin(u),
+            v * np.sin(u / 2),
+        ],
+        1,
+    )
+    gu, gv = np.meshgrid(np.linspace(0, 2 * np.pi, 2001), np.linspace(-w, w, 401), indexing="ij")
+    jac = np.sqrt((1 + gv * np.cos(gu / 2)) ** 2 + gv**2 / 4)  # |X_u x X_v|
+    exact = np.trapezoid(np.trapezoid(jac, gv[0], axis=1), gu[:, 0])
+    assert float(lmm.area(strip, lmm.build_rings(strip))) == pytest.approx(exact, rel=0.02)
+    big, small = 2.0, 0.5
+    u, v = (
+        a.ravel()
+        for a in np.meshgrid(
+            np.arange(120) / 120 * 2 * np.pi, np.arange(40) / 40 * 2 * np.pi, indexing="ij"
+        )
+    )
+    klein = np.stack(
+        [
+            (big + small * np.cos(v)) * np.cos(u),
+            (big + small * np.cos(v)) * np.sin(u),
+            small * np.sin(v) * np.cos(u / 2),
+            small * np.sin(v) * np.sin(u / 2),
+        ],
+        1,
+    )
+    g = np.linspace(0, 2 * np.pi, 4001)
+    exact = (
+        2
+        * np.pi
+        * np.trapezoid(
+            small * np.sqrt((big + small * np.cos(g)) ** 2 + small**2 * np.sin(g) ** 2 / 4), g
+        )
+    )
+    rings = lmm.build_rings(klein)
+    assert float(lmm.area(klein, rings)) == pytest.approx(exact, rel=0.005)
+    assert rings.stats()["orientation_conflicts"] > 0
+
+
 def test_sphere_in_r10_equals_r3(ico10):
     points, rings = ico10
     high = lmm.embed(points, 10, seed=3)

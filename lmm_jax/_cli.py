@@ -434,7 +434,8 @@ def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
 def _save(path: str, progress: _Progress, arrays: dict, header: str, values) -> None:
     """``--out``: all ``arrays`` to .npz, or one row per value (``header``) to .csv."""
     if Path(path).suffix.lower() == ".npz":
-        np.savez(path, **arrays)
+        with open(path, "wb") as file:  # np.savez would append ".npz" to "out.NPZ"
+            np.savez(file, **arrays)
     else:
         _write_table(path, header, np.arange(len(values)), values)
     progress.say(f"wrote {path}")
@@ -456,10 +457,9 @@ def _distance(args: argparse.Namespace, progress: _Progress) -> int:
     _check_plot(args.plot)
     sources = sorted(set(args.source))
     points, rings = _load(args, progress, lambda n_pts: _check_sources(sources, n_pts))
-    options = {} if args.method is None else {"method": args.method}
     label = f"source{'s' if len(sources) > 1 else ''}"
     with progress.step(f"geodesic distance from {len(sources)} {label}"):
-        dist = np.asarray(lmm.distance(points, rings, sources, **options))
+        dist = np.asarray(lmm.distance(points, rings, sources, method=args.method))
     reached = np.isfinite(dist)
     _row(label, ", ".join(map(str, sources)))
     _row(
@@ -723,10 +723,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     distance.add_argument(
         "--method",
-        default=None,
-        metavar="NAME",
-        help="Eikonal solver of lmm_jax.distance: fmm (fast marching, the default), sweep "
-        "(fast sweeping) or parallel (Jacobi iterations, for accelerators)",
+        choices=("parallel", "fmm", "sweep"),  # lmm_jax.DISTANCE_METHODS (tested)
+        default="parallel",
+        help="Eikonal solver of lmm_jax.distance: parallel (the default: the fast iterative "
+        "method, parallel updates near the front), fmm (fast marching) or sweep "
+        "(Gauss-Seidel sweeps in order of the current estimate)",
     )
     distance.add_argument(
         "--out",

@@ -285,7 +285,7 @@ def test_demo(tmp_path, capsys):
 def test_distance_from_the_pole(npy, sphere, tmp_path, capsys):
     points = sphere[0]
     pole, antipode = int(np.argmax(points[:, 2])), int(np.argmin(points[:, 2]))
-    out_npz, png = tmp_path / "d.npz", tmp_path / "d.png"
+    out_npz, png = tmp_path / "d.NPZ", tmp_path / "d.png"  # np.savez would add ".npz"
     code, out, err = run(
         capsys, "distance", npy, "--source", pole, "--out", out_npz, "--plot", png,
         "--method", "sweep",  # the same equations as the default fmm; faster on tiny clouds
@@ -349,8 +349,12 @@ def test_help_explains_every_option(capsys):
         assert option in text, option
     assert main(["distance", "--help"]) == 0
     text = capsys.readouterr().out
-    for option in ("--source", "--method", "fmm", "--out", "--plot", "--neighbors", "--normals"):
+    for option in ("--source", "--method", "--out", "--plot", "--neighbors", "--normals"):
         assert option in text, option
+    # Every method of lmm_jax.distance, and the default named as the library's.
+    words = " ".join(text.split())
+    assert all(f"{method} (" in words for method in lmm.DISTANCE_METHODS)
+    assert "parallel (the default" in words
 
 
 # --------------------------------------------------------------------------------------------
@@ -449,6 +453,12 @@ def _bad_files(tmp_path, points):
         ["member 'points' is not a .npy array"],
         lambda p: zipfile.ZipFile(p, "w").writestr("points.npy", b"not an array"),
     )
+
+    def save_npy(path):  # under any name: np.save(path) would append ".npy"
+        with path.open("wb") as file:
+            np.save(file, points)
+
+    add("array.npz", ["a .npy array, not a .npz archive", "rename"], save_npy)
     add(
         "text.npz",
         ["no array named 'points'", "readme.txt (not an array)"],
@@ -515,7 +525,7 @@ def test_bad_options_exit_2(npy, tmp_path, capsys):
         (["distance", npy, "--source", 362], "--source 362 is out of range", "0 .. 361"),
         (["distance", npy, "--source", -1], "argument --source", "start at 0"),
         (["distance", npy], "required", "--source"),
-        (["distance", npy, "--source", 0, "--method", "magic"], "method", "'magic'"),
+        (["distance", npy, "--source", 0, "--method", "magic"], "--method", "invalid choice"),
         (["distance", npy, "--source", 0, "--out", tmp_path / "d.npy"], "'.npy'", ".csv"),
         (["info", npy, "--columns", "0,0,1"], "--columns names column 0 twice"),
         (["info", npy, "--columns", "0,1,-3"], "--columns names column 0 twice"),

@@ -144,6 +144,7 @@ def geodesic_path(
             source).
         RuntimeError: the source was not reached within ``max_steps``.
     """
+    _validate.check_rings(rings)
     pts = _validate.host_points(points)
     if pts.shape != (rings.n_points, rings.dim):
         raise ValueError(
@@ -182,8 +183,9 @@ def geodesic_path(
     edge = float(np.linalg.norm(pts[tri[..., 1]] - pts[tri[..., 0]], axis=-1)[mask].mean())
     step = 0.5 * edge if step is None else step
     radius = 3.0 * edge if radius is None else radius
+    step, radius = (_validate.real(name, v) for name, v in (("step", step), ("radius", radius)))
     for name, value in (("step", step), ("radius", radius)):
-        if not (isinstance(value, numbers.Real) and np.isfinite(value) and value > 0):
+        if not (np.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive length, got {value!r}")
     source_tree = cKDTree(pts[sources])
     off, nearest_point = tree.query(current, k=1)

@@ -100,8 +100,9 @@ def flag(name: str, value) -> bool:
 def real(name: str, value):
     """A real scalar argument: a Python or NumPy number, a 0-d array, or a traced scalar
     (returned as is). Booleans, strings, complex numbers and sequences are refused."""
-    if isinstance(value, jax.core.Tracer):
-        if value.shape != () or not jnp.issubdtype(value.dtype, jnp.floating):
+    if isinstance(value, jax.core.Tracer):  # an integer too, as it is when concrete
+        kind = jnp.issubdtype(value.dtype, jnp.floating) or jnp.issubdtype(value.dtype, jnp.integer)
+        if value.shape != () or not kind:
             raise TypeError(f"{name} must be a real scalar, got {value.dtype}{value.shape}")
         return value
     arr = np.asarray(value) if isinstance(value, (numbers.Number, np.ndarray, jax.Array)) else None
@@ -118,6 +119,16 @@ def integer(name: str, value, low: int, high: int) -> int:
     if not low <= value <= high:
         raise ValueError(f"{name} must be in [{low}, {high}] for this cloud, got {value}")
     return value
+
+
+def check_rings(rings) -> None:
+    """A :class:`Rings`, or a TypeError that says where to get one."""
+    from ._rings import Rings  # here: _rings imports this module
+
+    if not isinstance(rings, Rings):
+        raise TypeError(
+            f"rings must be the Rings of lmm_jax.build_rings(points), got {type(rings).__name__}"
+        )
 
 
 def kernel_points(points, rings):
@@ -137,12 +148,7 @@ def kernel_points(points, rings):
             f"points must be float32 or float64 in the kernels, got {points.dtype}; cast it, "
             "e.g. points.astype(np.float64)"
         )
-    from ._rings import Rings  # here: _rings imports this module
-
-    if not isinstance(rings, Rings):
-        raise TypeError(
-            f"rings must be the Rings of lmm_jax.build_rings(points), got {type(rings).__name__}"
-        )
+    check_rings(rings)
     expected = (rings.n_points, rings.dim)
     if tuple(points.shape) != expected:
         raise ValueError(

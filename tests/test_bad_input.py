@@ -195,6 +195,14 @@ def test_geodesic_path_argument_types(cloud):
             lmm.geodesic_path(cloud, rings, d, start)
     with pytest.raises(TypeError, match="distance must be real"):
         lmm.geodesic_path(cloud, rings, d.astype(complex), 5)
+    with pytest.raises(TypeError, match="rings must be the Rings"):
+        lmm.geodesic_path(cloud, None, d, 5)  # was an AttributeError
+    with pytest.raises(TypeError, match="step must be a real number"):
+        lmm.geodesic_path(cloud, rings, d, 5, step=True)  # was taken as 1.0
+    # 0-d arrays are lengths (they were refused as "not a positive length").
+    path = lmm.geodesic_path(cloud, rings, d, 5, step=np.array(0.05), radius=jnp.array(0.5))
+    same = lmm.geodesic_path(cloud, rings, d, 5, step=0.05, radius=0.5)
+    np.testing.assert_array_equal(path, same)
 
 
 def test_kernels_take_float32_or_float64(cloud):

@@ -165,6 +165,11 @@ def test_bad_arguments(ellipsoid):
     for t in (True, None, 1j, [0.1]):
         with pytest.raises(TypeError, match="t must be a real number"):
             lmm.heat(points, rings, points[:, 0], t)
+    # An integer time under jit, as it is eagerly (it was refused as "not a real scalar").
+    traced = jax.jit(lambda t: lmm.heat(points, rings, points[:, 0], t))(1)
+    np.testing.assert_allclose(traced, lmm.heat(points, rings, points[:, 0], 1.0), rtol=1e-12)
+    with pytest.raises(TypeError, match="t must be a real scalar"):
+        jax.jit(lambda t: lmm.heat(points, rings, points[:, 0], t))(True)
     with pytest.raises(TypeError, match="tol must be a real number"):
         lmm.poisson(points, rings, points[:, 0], tol="1e-6")
     # A truthy string would silently pick the lumped matrix.

@@ -57,8 +57,9 @@ def _check_mass(m_diag) -> None:
     if dead.any():
         raise ValueError(
             f"eigs: the mass matrix is singular: {np.count_nonzero(dead)} points have no ring "
-            f"area (first: {_validate._first_bad(dead)}), every triangle at them degenerate "
-            "(points moved onto each other); move them apart or rebuild the rings"
+            f"area (first: {_validate._first_bad(dead)}): their rings have no triangles (built "
+            "with too small a fixed k) or only degenerate ones (points moved onto each "
+            "other); rebuild the rings (k=None adapts) or move the points apart"
         )
 
 

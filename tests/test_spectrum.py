@@ -247,6 +247,11 @@ def test_collapsed_ring_is_named(ellipsoid):
         for lumped in (True, False) if method != "jax-lobpcg" else (True,):
             with pytest.raises(ValueError, match=r"mass matrix is singular: \d+ points .*first: 5"):
                 lmm.eigs(collapsed, rings, 4, method=method, lumped=lumped)
+    # Rings with no triangles at all (a fixed k too small): not said to be points that moved.
+    tiny = lmm.icosphere(3)
+    with pytest.raises(ValueError, match="no triangles .* too small a fixed k"):
+        with pytest.warns(UserWarning, match="connected components"):
+            lmm.eigs(tiny, lmm.build_rings(tiny, 3), 5)
 
 
 def test_disconnected_cloud_warns_and_has_one_zero_per_component():

@@ -444,9 +444,10 @@ def eigs(
         gradient is NaN instead); ``eigs`` cannot see eigenvalue ``k + 1``, so ask for one
         more pair than you differentiate. The sign of each eigenvector (largest entry positive)
         is held fixed, so its derivative is that of a smooth branch. Reverse mode only:
-        ``jax.jvp``, ``jax.jacfwd`` and ``jax.hessian`` raise ``TypeError`` (a custom VJP
-        has no forward mode); with ``method="jax-dense"`` a Hessian-vector product as
-        ``jax.jvp`` of ``jax.grad`` works.
+        ``jax.jvp`` and ``jax.jacfwd`` raise ``TypeError`` (a custom VJP has no forward
+        mode), and ``jax.hessian`` or ``jax.jvp`` of ``jax.grad`` JAX's ``ValueError`` (the
+        host solvers' callbacks have none either); with ``method="jax-dense"`` a
+        Hessian-vector product as ``jax.jvp`` of ``jax.grad`` works.
 
     Raises:
         TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points; a mass

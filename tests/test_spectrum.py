@@ -186,6 +186,8 @@ def test_reverse_mode_only_and_dense_hessian_vector_products(rng):
     direction = jnp.asarray(direction / np.linalg.norm(direction))
     with pytest.raises(TypeError, match="forward-mode"):
         jax.jvp(lambda p: lmm.eigs(p, rings, 4)[0], (points,), (direction,))
+    with pytest.raises(ValueError, match="callbacks do not support JVP"):  # as documented
+        jax.hessian(lambda p: lmm.eigs(p, rings, 4)[0][1])(points)
     grad = jax.jit(jax.grad(lambda p: lmm.eigs(p, rings, 6, method="jax-dense")[0][1]))
     hvp = np.asarray(jax.jit(lambda p: jax.jvp(grad, (p,), (direction,))[1])(points))
     fd = np.asarray(_fd(lambda p: np.asarray(grad(p)), points, direction))

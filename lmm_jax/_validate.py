@@ -121,6 +121,9 @@ def integer(name: str, value, low: int, high: int) -> int:
     return value
 
 
+_KERNEL_RANGE = {"float64": (1e-70, 1e76), "float32": (1e-15, 1e18)}  # of max |coordinate|
+
+
 def check_rings(rings) -> None:
     """A :class:`Rings`, or a TypeError that says where to get one."""
     from ._rings import Rings  # here: _rings imports this module
@@ -163,11 +166,15 @@ def kernel_points(points, rings):
         )
     # The kernels form products of four coordinates (the Gram determinant); float64 is not
     # rescaled (see _geometry._parts), so beyond these its areas came out inf or exactly 0.
-    if big is not None and points.dtype == np.float64 and not (big == 0 or 1e-70 <= big <= 1e76):
+    # float32 is rescaled, but areas and distances still leave its range: on a sphere of
+    # radius 1e19 distances were 7% off and at 1e20 inf, at 1e-18 rings lost their area.
+    low, high = _KERNEL_RANGE[np.dtype(points.dtype).name]
+    if big is not None and not (big == 0 or low <= big <= high):
         raise ValueError(
-            f"points has coordinates of magnitude up to {big:.3g}, outside the float64 "
-            "kernels' range (about 1e-70 .. 1e76); rescale the cloud, e.g. points / "
-            f"{big:.3g} (the rings do not depend on scale), and scale the results back"
+            f"points has coordinates of magnitude up to {big:.3g}, outside the "
+            f"{points.dtype} kernels' range (about {low:.0e} .. {high:.0e}); rescale the "
+            f"cloud, e.g. points / {big:.3g} (the rings do not depend on scale), and scale "
+            "the results back"
         )
     # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
     return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)

@@ -47,6 +47,14 @@ def test_extreme_scales(cloud):
     for scale in (1e-60, 1e70):  # inside the range: the unit cloud's area, scaled
         area = float(lmm.area(cloud * scale, rings)) / scale**2
         assert area == pytest.approx(float(lmm.area(cloud, rings)), rel=1e-12)
+    # float32 rescales its geometry, but areas and distances leave its range: at 1e19 the
+    # distances were 7% off and at 1e20 inf; at 1e-18 rings lost their area.
+    for scale in (1e-18, 1e19):
+        with pytest.raises(ValueError, match="float32 kernels' range .* rescale the cloud"):
+            lmm.distance((cloud * scale).astype(np.float32), rings, 0)
+    for scale in (1e-14, 1e17):
+        area = float(lmm.area((cloud * scale).astype(np.float32), rings)) / scale**2
+        assert area == pytest.approx(float(lmm.area(cloud, rings)), rel=1e-6)
 
 
 @pytest.mark.parametrize(

@@ -1518,7 +1518,7 @@ def _split_quadrilaterals(verts, count, is_open, rows):
                     listed |= row == w
                 bad = ~listed & (~open_c | ((t >= 0) & (t < n_c)))
                 found.append(np.stack([c[bad], u[bad], w[bad]], 1))
-        return np.concatenate(found)
+        return np.concatenate(found) if found else np.zeros((0, 3), np.int64)
 
     c, u, w = unlisted(rows).T
     at_c = _slot(verts, count, u, c)

@@ -139,7 +139,7 @@ def _parts(points: jax.Array, rings: Rings) -> _Parts:
 
 
 def _gram_determinant(u1: tuple, u2: tuple, g11: jax.Array, g12: jax.Array) -> jax.Array:
-    """``|e1 x e2|^2`` in any R^n, to a few eps of ``g11 g22``'s square root.
+    """``|e1 x e2|^2`` in any R^n, with the sine of the angle between them good to a few eps.
 
     The textbook ``g11 g22 - g12^2`` cancels to an error of ``eps g11 g22``, so a sliver's
     sine came out near ``sqrt(eps)`` instead of 0: a corner moved onto the middle of the
@@ -147,8 +147,8 @@ def _gram_determinant(u1: tuple, u2: tuple, g11: jax.Array, g12: jax.Array) -> j
     of real slivers (cot 50) were off by 1e-11 in float64 and 7e-3 in float32 (now 1e-14 and
     2e-5). Up to R^4 it is the sum of the squared 2 x 2 minors (Lagrange's identity), as
     fast as the textbook form; beyond, where the minors grow as n^2, ``g11`` times the
-    squared part of ``e2`` orthogonal to ``e1``, which costs a division (7 times slower
-    at 100k points in R^3)."""
+    squared part of ``e2`` orthogonal to ``e1``, which costs a division (in R^3 it made
+    ``area`` 7 times slower at 100k points)."""
     n = len(u1)
     if n <= 4:
         return sum((u1[a] * u2[b] - u1[b] * u2[a]) ** 2 for a in range(n) for b in range(a + 1, n))

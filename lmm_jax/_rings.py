@@ -1499,9 +1499,16 @@ def _split_quadrilaterals(verts, count, is_open, rows):
     by slot: the ring of the vertex at slot ``s`` must list those at ``s - 1`` and ``s + 1``
     (where they make triangles with it)."""
     width = int(count.max(initial=0))
-    # Slot-major, so that the ring of each u is a column and the test runs along rows.
-    lists = np.ascontiguousarray(verts[:, :width].T, dtype=np.int32)
-    lists[np.arange(width)[:, None] >= count] = -1
+    # Slot-major, so that the ring of each u is a column and the test runs along rows (the
+    # lists are padded with -1, which no vertex equals). The later rounds test a few rows:
+    # for them the transpose of the rows needed, not of every ring (0.015 s at 100k points).
+    if 4 * rows.size < len(count):
+        rows_needed = np.unique(np.r_[rows, verts[rows, :width].ravel()])
+        rows_needed = rows_needed[rows_needed >= 0]
+        lists = np.full((width, len(count)), -1, np.int32)
+        lists[:, rows_needed] = verts[rows_needed, :width].T
+    else:
+        lists = np.ascontiguousarray(verts[:, :width].T, dtype=np.int32)
 
     def unlisted(rows):  # the triangles (c, u, w) of the rings ``rows`` that ring u lacks
         n, opened, found = count[rows], is_open[rows], []

@@ -218,11 +218,13 @@ def _load(
     ``check(N)`` validates options that depend on the number of points, before the rings are
     built, so that a bad option fails fast.
     """
-    from ._io import read_points
+    from ._io import read_cloud
 
     with progress.step(f"reading {args.file}") as step:
-        table = read_points(args.file)
+        table, file_normals = read_cloud(args.file)
         step["note"] = f"{table.shape[0]} points in R^{table.shape[1]}"
+        if file_normals is not None and args.normals is None:
+            step["note"] += ", with normals (used for the tangent planes; --normals pca: not)"
 
     width = table.shape[1]
 
@@ -236,16 +238,24 @@ def _load(
             raise ValueError(f"{option} names column {twice[0]} twice")
         return chosen
 
-    normal_cols = None if args.normals is None else columns("--normals", args.normals)
+    normal_cols, normals = [], None if args.normals == "pca" else file_normals
+    if isinstance(args.normals, list):
+        if Path(args.file).suffix.lower() == ".ply":
+            raise ValueError(
+                "--normals takes columns of a text table; a PLY file's normals are its vertex "
+                "properties nx, ny, nz, used when it has them (--normals pca: PCA planes)"
+            )
+        normal_cols = columns("--normals", args.normals)
     if args.columns is not None:
         coord_cols = columns("--columns", args.columns)
-        shared = sorted(set(coord_cols) & set(normal_cols or []))
+        shared = sorted(set(coord_cols) & set(normal_cols))
         if shared:
             raise ValueError(f"--columns and --normals both name column {shared[0]}")
     else:  # all columns, less those of the normals
-        coord_cols = [c for c in range(width) if c not in (normal_cols or [])]
+        coord_cols = [c for c in range(width) if c not in normal_cols]
     points = np.ascontiguousarray(table[:, coord_cols], dtype=_dtype(args))
-    normals = None if normal_cols is None else table[:, normal_cols]
+    if normal_cols:
+        normals = table[:, normal_cols]
     if check is not None:
         check(points.shape[0])
     return points, _build(points, args, progress, normals)
@@ -522,11 +532,16 @@ def _columns(text: str) -> list[int]:
         ) from err
 
 
+def _normal_columns(text: str) -> list[int] | str:
+    return "pca" if text == "pca" else _columns(text)
+
+
 _FORMATS_HELP = (
     "FILE is a point cloud, one point per row, in R^n (n >= 2): .npy (a 2-D array), .npz "
     "(the array 'points', or the only 2-D one), .xyz/.txt/.csv (numeric columns, whitespace or "
-    "comma separated, '#' comments, an optional header line), or the vertices of a mesh in "
-    '.ply (ASCII or binary), .obj or .off (these need meshio: pip install "lmm-jax[io]").'
+    "comma separated, '#' comments, an optional header line), the vertices of a .ply file "
+    "(ASCII or binary: x, y, z and, where it has them, the normals nx, ny, nz), or of a mesh in "
+    '.obj or .off (these need meshio: pip install "lmm-jax[io]").'
 )
 
 
@@ -599,12 +614,13 @@ def _parser() -> argparse.ArgumentParser:
     )
     from_file.add_argument(
         "--normals",
-        type=_columns,
+        type=_normal_columns,
         default=None,
         metavar="I,J,K",
         help="columns of the file that hold normals (e.g. 3,4,5 for x y z nx ny nz), used for "
         "the tangent planes instead of PCA; oriented normals also keep the far face of thin "
-        "parts out of the rings (R^3 only); default: PCA planes",
+        "parts out of the rings (R^3 only); 'pca': PCA planes. Default: a .ply file's vertex "
+        "normals (nx ny nz) where it has them, else PCA planes",
     )
 
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")

@@ -8,11 +8,17 @@ One entry point, :func:`read_points`, picks the reader from the file name's exte
   delimited, ``#`` comments, an optional header line of column names (no field a number; a
   first line with a number in it is data, and must parse), UTF-8 with or without a
   byte-order mark;
-- ``.ply`` (ASCII and binary), ``.obj``, ``.off``: the vertices of a mesh, read with ``meshio``
-  (the optional extra ``io``: ``pip install "lmm-jax[io]"``). Faces are ignored: the local mesh
-  method builds its own connectivity from the points. The counts of a PLY or OFF header must
-  match the data; of an OBJ ``v`` line, x, y and z are taken (a fourth value is a weight, or
-  three more a colour).
+- ``.ply`` (ASCII, binary little- and big-endian): the ``x``, ``y``, ``z`` properties of the
+  ``vertex`` element, in whatever order and among whatever other properties the file has, and
+  its normals when it has all three of ``nx``, ``ny``, ``nz`` (or ``normal_x``, ...). Read here,
+  not with ``meshio``, which ignored the property names (a file listing ``z`` first came out
+  rotated) and dropped the normals.
+- ``.obj``, ``.off``: the vertices of a mesh, read with ``meshio`` (the optional extra ``io``:
+  ``pip install "lmm-jax[io]"``). Of an OBJ ``v`` line, x, y and z are taken (a fourth value is
+  a weight, or three more a colour).
+
+Faces are ignored: the local mesh method builds its own connectivity from the points. The
+element counts of a PLY or OFF header must match the data.
 
 Every failure raises ``FileNotFoundError`` (no such file), ``ImportError`` (``meshio`` missing) or
 ``ValueError`` (unknown extension, unreadable or non-numeric content), with a message that names
@@ -28,16 +34,17 @@ import re
 import warnings
 import zipfile
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["read_points", "ARRAY_FORMATS", "TEXT_FORMATS", "MESH_FORMATS", "FORMATS"]
+__all__ = ["read_cloud", "read_points", "ARRAY_FORMATS", "TEXT_FORMATS", "MESH_FORMATS", "FORMATS"]
 
 ARRAY_FORMATS = (".npy", ".npz")
 TEXT_FORMATS = (".xyz", ".txt", ".csv")
 # Extension -> meshio's file_format name. Passing it explicitly keeps meshio from guessing.
-_MESHIO_FORMAT = {".ply": "ply", ".obj": "obj", ".off": "off"}
-MESH_FORMATS = tuple(_MESHIO_FORMAT)
+_MESHIO_FORMAT = {".obj": "obj", ".off": "off"}
+MESH_FORMATS = (".ply", *_MESHIO_FORMAT)
 FORMATS = ARRAY_FORMATS + TEXT_FORMATS + MESH_FORMATS
 # Text tables are UTF-8; a byte-order mark (spreadsheet exports) is not part of the first row.
 _TEXT_ENCODING = "utf-8-sig"
@@ -56,22 +63,32 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
 
     Raises:
         FileNotFoundError: ``path`` does not exist or is not a file.
-        ImportError: a mesh format was asked for and ``meshio`` is not installed.
+        ImportError: an OBJ or OFF file was given and ``meshio`` is not installed.
         ValueError: unknown extension, or a file that cannot be read as its format says, or
             whose content is not a 2-D numeric table.
     """
+    return read_cloud(path)[0]
+
+
+def read_cloud(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
+    """:func:`read_points`, and the normals the file holds: ``(N, 3)`` float64 from a PLY file
+    whose vertices have ``nx``, ``ny``, ``nz`` (or ``normal_x``, ``normal_y``, ``normal_z``),
+    ``None`` otherwise (a text table's normals are columns: the caller picks them)."""
     path = Path(path)
     if not path.exists():
         raise FileNotFoundError(f"{path}: no such file")
     if not path.is_file():
         raise FileNotFoundError(f"{path}: not a file")
     ext = path.suffix.lower()
+    normals = None
     if ext == ".npy":
         arr = _read_npy(path)
     elif ext == ".npz":
         arr = _read_npz(path)
     elif ext in TEXT_FORMATS:
         arr = _read_text(path)
+    elif ext == ".ply":
+        arr, normals = _read_ply(path)
     elif ext in _MESHIO_FORMAT:
         arr = _read_mesh(path, _MESHIO_FORMAT[ext])
     else:
@@ -79,7 +96,7 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
             f"{path}: unknown file format {ext or '(no extension)'!r}; supported: "
             + ", ".join(FORMATS)
         )
-    return _as_points(path, arr)
+    return _as_points(path, arr), normals
 
 
 def _as_points(path: Path, arr: np.ndarray) -> np.ndarray:
@@ -214,41 +231,184 @@ def _first_bad_line(path: Path, skip: int, delimiter: str | None) -> str | None:
 
 _HEADER_BYTES = 1 << 16  # PLY and OFF headers are a few lines; this is far more than enough
 
+# PLY scalar types (both spellings of the format's versions) -> NumPy type codes.
+_PLY_TYPES = {
+    **dict.fromkeys(("char", "int8"), "i1"),
+    **dict.fromkeys(("uchar", "uint8"), "u1"),
+    **dict.fromkeys(("short", "int16"), "i2"),
+    **dict.fromkeys(("ushort", "uint16"), "u2"),
+    **dict.fromkeys(("int", "int32"), "i4"),
+    **dict.fromkeys(("uint", "uint32"), "u4"),
+    **dict.fromkeys(("float", "float32"), "f4"),
+    **dict.fromkeys(("double", "float64"), "f8"),
+}
+_PLY_NORMALS = (("nx", "ny", "nz"), ("normal_x", "normal_y", "normal_z"))
+_PLY_FORMATS = {"ascii": None, "binary_little_endian": "<", "binary_big_endian": ">"}
 
-def _header_counts(path: Path, file_format: str) -> tuple[int, int, bool] | None:
-    """What a PLY or OFF header declares: the vertices, all elements (vertices, faces, ...)
-    and whether the body is text; ``None`` for OBJ, which declares nothing.
+
+class _PlyElement(NamedTuple):
+    name: str
+    count: int
+    # (name, type code, type code of the count or None for a scalar), in the file's order
+    properties: list
+
+
+def _ply_header(path: Path, data: bytes) -> tuple[str | None, list[_PlyElement], int]:
+    """The byte order (``None`` for ASCII), the elements and the offset of the body."""
+    if not data.startswith(b"ply"):
+        raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
+    end = data.find(b"end_header", 0, _HEADER_BYTES)
+    if end < 0:
+        raise ValueError(f"{path}: the PLY header has no end_header line (truncated file?)")
+    body = data.find(b"\n", end) + 1 or len(data)
+    order, elements = "unset", []
+    for line in data[:end].decode("ascii", "replace").splitlines()[1:]:
+        words = line.split()
+        if not words or words[0] in ("comment", "obj_info"):
+            continue
+        if words[0] == "format":
+            if len(words) < 2 or words[1] not in _PLY_FORMATS:
+                raise ValueError(
+                    f"{path}: the PLY format line must say ascii, binary_little_endian or "
+                    f"binary_big_endian, got {' '.join(words[1:2]) or 'none'}"
+                )
+            order = _PLY_FORMATS[words[1]]
+        elif words[0] == "element":
+            if len(words) != 3 or not re.fullmatch(r"\d+", words[2]):
+                raise ValueError(f"{path}: bad PLY element line {line.strip()!r}")
+            elements.append(_PlyElement(words[1], int(words[2]), []))
+        elif words[0] == "property" and elements:
+            types = words[2:4] if words[1:2] == ["list"] else words[1:2]
+            shape_ok = len(words) == (5 if words[1:2] == ["list"] else 3)
+            if not shape_ok or not all(t in _PLY_TYPES for t in types):
+                raise ValueError(f"{path}: bad PLY property line {line.strip()!r}")
+            codes = [_PLY_TYPES[t] for t in types]
+            prop = (words[-1], codes[-1], codes[0] if len(codes) == 2 else None)
+            if any(p[0] == prop[0] for p in elements[-1].properties):
+                raise ValueError(f"{path}: the PLY element {elements[-1].name} has two {prop[0]!r}")
+            elements[-1].properties.append(prop)
+        else:
+            raise ValueError(f"{path}: unexpected PLY header line {line.strip()!r}")
+    if order == "unset":
+        raise ValueError(f"{path}: the PLY header has no format line")
+    return order, elements, body
+
+
+def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
+    """The vertices' ``x y z`` and, where all three are there, their normals."""
+    data = path.read_bytes()
+    order, elements, body = _ply_header(path, data)
+    vertex = next((e for e in elements if e.name == "vertex"), None)
+    if vertex is None:
+        raise ValueError(f"{path}: the PLY header declares no vertex element")
+    names = [p[0] for p in vertex.properties]
+    missing = [c for c in "xyz" if c not in names]
+    if missing:
+        raise ValueError(
+            f"{path}: the PLY vertices have no {' or '.join(missing)} property (they have: "
+            f"{', '.join(names) or 'none'})"
+        )
+    normal = next((list(n) for n in _PLY_NORMALS if set(n) <= set(names)), [])
+    columns = [names.index(c) for c in ["x", "y", "z", *normal]]
+    before = elements[: elements.index(vertex)]
+    if order is None:
+        table = _ply_text_vertices(path, data[body:], elements, before, vertex)
+    else:
+        table = _ply_binary_vertices(path, data, body, order, before, vertex)
+    table = table[:, columns].astype(np.float64)
+    return table[:, :3], (table[:, 3:] if normal else None)
+
+
+def _ply_text_vertices(path, body: bytes, elements, before, vertex) -> np.ndarray:
+    # One item per line (as every writer does); the element counts must match the lines, or
+    # the vertices would be read from the wrong lines.
+    lines = [ln for ln in body.splitlines() if ln.strip()]
+    total = sum(e.count for e in elements)
+    if len(lines) != total:
+        raise ValueError(
+            f"{path}: the header declares {vertex.count} vertices and {total} elements in "
+            f"all, but the file holds {len(lines)} data lines; fix the counts in the header"
+        )
+    first = sum(e.count for e in before)
+    rows = lines[first : first + vertex.count]
+    width = len(vertex.properties)
+    if all(p[2] is None for p in vertex.properties):
+        with contextlib.suppress(ValueError):  # then the loop below names the line
+            values = np.array(b" ".join(rows).split(), dtype=np.float64)
+            if values.size == vertex.count * width:
+                return values.reshape(vertex.count, width)
+    out = np.full((vertex.count, width), np.nan)  # a list property's column stays NaN
+    for number, line in enumerate(rows):
+        words, at = line.split(), 0
+        try:
+            for column, (_, _, count_type) in enumerate(vertex.properties):
+                if count_type is None:
+                    out[number, column] = float(words[at])
+                at += 1 if count_type is None else 1 + int(words[at])
+            if at != len(words):
+                raise IndexError
+        except (ValueError, IndexError):
+            shown = line.strip()[:60].decode("ascii", "replace")
+            raise ValueError(
+                f"{path}: PLY vertex {number} is not {width} numeric properties: {shown!r}"
+            ) from None
+    return out
+
+
+def _ply_binary_vertices(path, data: bytes, offset: int, order: str, before, vertex):
+    for element in before:  # faces or other elements ahead of the vertices
+        offset = _ply_items(path, data, offset, order, element)[1]
+    return _ply_items(path, data, offset, order, vertex)[0]
+
+
+def _ply_items(path, data: bytes, offset: int, order: str, element):
+    """The scalar properties of a binary element's items, ``(count, properties)`` (NaN in the
+    columns of list properties), and the offset after them."""
+    props = element.properties
+    if all(p[2] is None for p in props):  # records of one size: all at once
+        record = np.dtype([(name, order + code) for name, code, _ in props])
+        readable = max(len(data) - offset, 0) // max(record.itemsize, 1)
+        if readable < element.count:
+            noun = "vertices" if element.name == "vertex" else f"{element.name} elements"
+            raise ValueError(
+                f"{path}: the header declares {element.count} {noun}, but the file holds "
+                f"{readable} readable {noun}; fix the counts in the header (or the file is "
+                "truncated)"
+            )
+        items = np.frombuffer(data, record, element.count, offset)
+        table = np.zeros((element.count, len(props)))
+        for column, name in enumerate(record.names):
+            table[:, column] = items[name]
+        return table, offset + element.count * record.itemsize
+    out = np.full((element.count, len(props)), np.nan)
+    try:
+        for item in range(element.count):  # item by item: a list's length is in the data
+            for column, (_, code, count_type) in enumerate(props):
+                if count_type is None:
+                    out[item, column] = np.frombuffer(data, order + code, 1, offset)[0]
+                    offset += np.dtype(code).itemsize
+                else:
+                    n = int(np.frombuffer(data, order + count_type, 1, offset)[0])
+                    offset += np.dtype(count_type).itemsize + n * np.dtype(code).itemsize
+            if offset > len(data):  # a list's values, skipped, end beyond the data
+                raise ValueError
+    except ValueError:  # or np.frombuffer beyond the end of the data
+        raise ValueError(
+            f"{path}: the file ends within its {element.name} element (item {item} of "
+            f"{element.count} declared); fix the counts in the header (or the file is truncated)"
+        ) from None
+    return out, offset
+
+
+def _off_counts(path: Path) -> tuple[int, int]:
+    """The vertices and all elements (vertices and faces) an OFF header declares.
 
     Checked before meshio reads the file: meshio 5.3 skips blank lines until it finds the next
     header line and never checks for the end of the file, so a truncated header made it loop
     forever, and a count that is not a number made it exit the interpreter.
     """
-    if file_format == "obj":
-        return None
     with open(path, "rb") as fh:
         head = fh.read(_HEADER_BYTES)
-    if file_format == "ply":
-        if not head.startswith(b"ply"):
-            raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
-        if b"end_header" not in head:
-            raise ValueError(f"{path}: the PLY header has no end_header line (truncated file?)")
-        header = head[: head.index(b"end_header")].decode("ascii", "replace").splitlines()
-        fmt = next((ln.split()[1:2] for ln in header if ln.startswith("format")), [])
-        if fmt not in (["ascii"], ["binary_little_endian"], ["binary_big_endian"]):
-            raise ValueError(
-                f"{path}: the PLY format line must say ascii, binary_little_endian or "
-                f"binary_big_endian, got {' '.join(fmt) or 'none'}"
-            )
-        counts = {}
-        for line in header:
-            if line.startswith("element"):
-                words = line.split()
-                if len(words) != 3 or not re.fullmatch(r"\d+", words[2]):
-                    raise ValueError(f"{path}: bad PLY element line {line.strip()!r}")
-                counts[words[1]] = int(words[2])
-        if "vertex" not in counts:
-            raise ValueError(f"{path}: the PLY header declares no vertex element")
-        return counts["vertex"], sum(counts.values()), fmt == ["ascii"]
     lines = [ln.split(b"#", 1)[0].strip() for ln in head.splitlines()]
     if not head.strip():
         raise ValueError(f"{path}: the file is empty")
@@ -265,18 +425,15 @@ def _header_counts(path: Path, file_format: str) -> tuple[int, int, bool] | None
             f"{path}: the OFF counts line must be three non-negative integers "
             f"(vertices faces edges), got {shown!r}"
         )
-    return int(numbers[0]), int(numbers[0]) + int(numbers[1]), True
+    return int(numbers[0]), int(numbers[0]) + int(numbers[1])
 
 
-def _body_lines(path: Path, file_format: str) -> int:
-    """The data lines after a text PLY or OFF header (blank lines and OFF comments left out)."""
+def _off_body_lines(path: Path) -> int:
+    """The data lines after the "OFF" line and the counts line (blank and comment lines left
+    out)."""
     with open(path, "rb") as fh:
-        lines = fh.read().splitlines()
-    if file_format == "ply":
-        body = lines[next(i for i, ln in enumerate(lines) if ln.strip() == b"end_header") + 1 :]
-    else:  # after the "OFF" line and the counts line
-        body = [ln.split(b"#", 1)[0] for ln in lines[1:]]
-        body = body[next(i for i, ln in enumerate(body) if ln.strip()) + 1 :]
+        body = [ln.split(b"#", 1)[0] for ln in fh.read().splitlines()[1:]]
+    body = body[next(i for i, ln in enumerate(body) if ln.strip()) + 1 :]
     return sum(1 for ln in body if ln.strip())
 
 
@@ -288,7 +445,7 @@ def _read_mesh(path: Path, file_format: str) -> np.ndarray:
             f"reading {path.suffix} files needs the optional dependency meshio: "
             'pip install "lmm-jax[io]" (or pip install meshio)'
         ) from err
-    declared = _header_counts(path, file_format)
+    declared = _off_counts(path) if file_format == "off" else None
     said = io.StringIO()
     try:
         # meshio prints some errors and then raises SystemExit: keep both from the caller.
@@ -301,15 +458,14 @@ def _read_mesh(path: Path, file_format: str) -> np.ndarray:
         raise ValueError(f"{path}: cannot read as {file_format.upper()} ({why})") from err
     points = np.asarray(mesh.points)
     if declared is not None:
-        n_vertex, n_elements, text = declared
+        n_vertex, n_elements = declared
         # meshio reads as many rows as it finds: a count above the data gave fewer points,
         # and one below took the rest of the vertices for faces, both without a word.
-        n_lines = _body_lines(path, file_format) if text else n_elements
+        n_lines = _off_body_lines(path)
         if len(points) != n_vertex or n_lines != n_elements:
             raise ValueError(
                 f"{path}: the header declares {n_vertex} vertices and {n_elements} elements "
-                f"in all, but the file holds {n_lines if text else len(points)} "
-                f"{'data lines' if text else 'readable vertices'}; fix the counts in the header"
+                f"in all, but the file holds {n_lines} data lines; fix the counts in the header"
             )
     elif points.ndim == 2 and 0 < points.shape[1] < 3:
         raise ValueError(f"{path}: OBJ vertices need x, y and z, got {points.shape[1]} values")

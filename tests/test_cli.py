@@ -16,7 +16,7 @@ import pytest
 
 import lmm_jax as lmm
 from lmm_jax._cli import main
-from lmm_jax._io import read_points
+from lmm_jax._io import read_cloud, read_points
 
 PNG = b"\x89PNG\r\n\x1a\n"
 NU = 6  # 362 points: every command takes well under a second on it
@@ -119,6 +119,94 @@ def test_read_points_every_format(kind, sphere, tmp_path):
     got = read_points(path)
     assert got.dtype == np.float64 and got.flags.c_contiguous
     np.testing.assert_allclose(got, points, rtol=0, atol=1e-15)
+
+
+def _ply_bytes(fmt: str, elements) -> bytes:
+    """A PLY file written here, independently of the reader: ``elements`` is a list of
+    ``(name, [(property, type or ("list", count type, type))], rows)``, each row a list of
+    the properties' values (a list for a list property)."""
+    codes = {"uchar": "u1", "int": "i4", "float": "f4", "double": "f8"}
+    head = [f"ply\nformat {fmt} 1.0\ncomment written by the test\nobj_info none"]
+    for name, props, rows in elements:
+        head.append(f"element {name} {len(rows)}")
+        for prop, kind in props:
+            head.append(f"property {' '.join(kind) if isinstance(kind, tuple) else kind} {prop}")
+    data = ("\n".join(head) + "\nend_header\n").encode()
+    order = {"binary_little_endian": "<", "binary_big_endian": ">"}.get(fmt)
+    for _, props, rows in elements:
+        for row in rows:
+            if order is None:
+                fields = [
+                    [len(v), *map(float, v)] if isinstance(v, list) else [float(v)] for v in row
+                ]
+                data += (" ".join(repr(x) for f in fields for x in f) + "\n").encode()
+                continue
+            for (_, kind), v in zip(props, row, strict=True):
+                if isinstance(kind, tuple):
+                    data += np.array(len(v), order + codes[kind[1]]).tobytes()
+                    data += np.array(v, order + codes[kind[2]]).tobytes()
+                else:
+                    data += np.array(v, order + codes[kind]).tobytes()
+    return data
+
+
+@pytest.mark.parametrize("fmt", ["ascii", "binary_little_endian", "binary_big_endian"])
+@pytest.mark.parametrize("vertex_list", [False, True])
+def test_read_ply_by_property_name_with_normals(fmt, vertex_list, sphere, tmp_path):
+    # Properties in any order among others, faces ahead of the vertices, the normals under
+    # either name, a list property among the vertices'. meshio took the first three
+    # properties for x, y, z (this file came out rotated) and dropped the normals.
+    points, faces = sphere[:2]
+    normals = -2.0 * points  # any length and sign: the reader passes them on as they are
+    nx, ny, nz = ("normal_x", "normal_y", "normal_z") if vertex_list else ("nx", "ny", "nz")
+    props = [("z", "double"), ("red", "uchar"), (nx, "float"), ("x", "double")]
+    props += [(ny, "float"), ("y", "double"), (nz, "float")]
+    rows = [[p[2], 7, n[0], p[0], n[1], p[1], n[2]] for p, n in zip(points, normals, strict=True)]
+    if vertex_list:
+        props.insert(2, ("extra", ("list", "uchar", "float")))
+        rows = [r[:2] + [[1.0] * (i % 3)] + r[2:] for i, r in enumerate(rows)]
+    faces_element = (
+        "face",
+        [("vertex_indices", ("list", "uchar", "int"))],
+        [[f] for f in faces[:3].tolist()],
+    )
+    path = tmp_path / "scan.ply"
+    path.write_bytes(_ply_bytes(fmt, [faces_element, ("vertex", props, rows)]))
+    got, got_normals = read_cloud(path)
+    single = np.float64 if fmt == "ascii" else np.float32  # text keeps every digit written
+    np.testing.assert_array_equal(got, points)
+    np.testing.assert_array_equal(got_normals, normals.astype(single))
+    assert got_normals.dtype == np.float64
+    # Without normals, none come back.
+    plain = [("x", "float"), ("y", "float"), ("z", "float"), ("nx", "float")]
+    path.write_bytes(_ply_bytes(fmt, [("vertex", plain, np.hstack([points, normals[:, :1]]))]))
+    got, got_normals = read_cloud(path)
+    assert got_normals is None
+    np.testing.assert_array_equal(got, points.astype(single))
+
+
+def test_info_uses_ply_normals(tmp_path, capsys):
+    # A pancake thinner than its sampling, where PCA planes tilt towards the far face and the
+    # given normals change the rings (area 7% apart).
+    axes = np.array([1.0, 0.7, 0.05])
+    points = lmm.random_ellipsoid(800, axes=tuple(axes), seed=3)
+    normals = points / axes**2
+    props = [(c, "double") for c in ("x", "y", "z", "nx", "ny", "nz")]
+    path = tmp_path / "scan.ply"
+    data = _ply_bytes("binary_little_endian", [("vertex", props, np.hstack([points, normals]))])
+    path.write_bytes(data)
+    with_normals = float(lmm.area(points, lmm.build_rings(points, normals=normals)))
+    pca = float(lmm.area(points, lmm.build_rings(points)))
+    assert abs(with_normals / pca - 1) > 0.05  # the two are told apart
+    code, out, err = run(capsys, "info", path)
+    assert code == 0, err
+    assert "with normals (used for the tangent planes" in err
+    assert value(out, "area") == pytest.approx(with_normals, rel=1e-9)
+    code, out, err = run(capsys, "info", path, "--normals", "pca")
+    assert code == 0, err
+    assert value(out, "area") == pytest.approx(pca, rel=1e-9)
+    code, out, err = run(capsys, "info", path, "--normals", "3,4,5")
+    assert code == 2 and "a PLY file's normals are its vertex properties nx, ny, nz" in err
 
 
 def test_read_points_npy_and_integer_arrays(tmp_path):
@@ -410,7 +498,7 @@ def _bad_files(tmp_path, points):
     add("notply.ply", ["not a PLY file"], lambda p: p.write_text("solid cube\n"))
     add(
         "broken.ply",
-        ["cannot read as PLY"],
+        ["PLY vertices have no y or z property", "(they have: x)"],
         lambda p: p.write_text(
             "ply\nformat ascii 1.0\nelement vertex 5\nproperty float x\nend_header\n1\n"
         ),  # fmt: skip
@@ -433,6 +521,31 @@ def _bad_files(tmp_path, points):
         body = points[:5].astype("<f4").tobytes() if fmt != "ascii" else rows.encode()
         data = (ply.format(fmt, count) + "end_header\n").encode() + body
         add(name, words, functools.partial(Path.write_bytes, data=data))
+    vertex = "element vertex 5\n" + "".join(f"property float {c}\n" for c in "xyz")
+    for name, header, words in (
+        ("property.ply", "element vertex 5\nproperty float\n", ["bad PLY property line"]),
+        ("type.ply", "element vertex 5\nproperty float128 x\n", ["'property float128 x'"]),
+        ("twice.ply", vertex + "property float x\n", ["element vertex has two 'x'"]),
+        ("typo.ply", "elemnt vertex 5\n", ["unexpected PLY header line 'elemnt vertex 5'"]),
+        ("novertex.ply", "element face 0\n", ["declares no vertex element"]),
+    ):
+        text = f"ply\nformat ascii 1.0\n{header}end_header\n{rows}"
+        add(name, words, functools.partial(Path.write_text, data=text))
+    add("noformat.ply", ["no format line"], lambda p: p.write_text(f"ply\n{vertex}end_header\n"))
+    add(
+        "row.ply",
+        ["PLY vertex 1 is not 3 numeric properties", "'0 1'"],
+        lambda p: p.write_text(
+            f"ply\nformat ascii 1.0\n{vertex}end_header\n0 0 1\n0 1\n" + rows[-16:] * 3
+        ),
+    )
+    faces_first = "ply\nformat binary_big_endian 1.0\nelement face 2\n"
+    faces_first += "property list uchar int vertex_indices\n" + vertex + "end_header\n"
+    add(
+        "faces.ply",
+        ["ends within its face element (item 1 of 2 declared)"],
+        lambda p: p.write_bytes(faces_first.encode() + b"\x03" + b"\x00" * 12 + b"\x03\x00"),
+    )
     add("noheader.off", ["not an OFF file"], lambda p: p.write_text(rows))
     add("negative.off", ["counts line", "'-5 0 0'"], lambda p: p.write_text(f"OFF\n-5 0 0\n{rows}"))
     add(

@@ -36,6 +36,7 @@ __all__ = ["geodesic_path"]
 
 _KINK = 0.9  # |grad d| of the fit below this: it straddles a kink of d (a ridge, a peak)
 _WIDTH = 4.0  # surface fit weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
+_MIN_STEP = 1e-3  # the smallest step, relative to the mean ring edge
 
 
 def _quadratic_basis(uv: np.ndarray) -> np.ndarray:
@@ -128,7 +129,8 @@ def geodesic_path(
         rings: their rings (for the shape check and the default step).
         distance: ``(N,)`` distance map, e.g. from :func:`distance`; its zeros are the sources.
         start: a point index, or an ``(n,)`` point on (or near) the sampled surface.
-        step: step length along the surface; default half the mean ring edge length ``h``.
+        step: step length along the surface; default half the mean ring edge length ``h``,
+            at least ``h / 1000``.
         k: neighbours in the MLS fit of the surface (at least 6 for a quadratic).
         radius: support of the MLS fit of the distance (a Wendland weight); default ``3 h``.
         max_steps: a bound on the number of steps (a positive integer); default four times the
@@ -187,6 +189,14 @@ def geodesic_path(
     for name, value in (("step", step), ("radius", radius)):
         if not (np.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive length, got {value!r}")
+    if step < _MIN_STEP * edge:
+        # step=1e-9 on a unit sphere made a default max_steps of 8e9: it ran for hours.
+        raise ValueError(
+            f"step={step:.3g} is below {_MIN_STEP:g} of the mean ring edge {edge:.3g}: the "
+            "path would take that many times more steps than its default and be no more "
+            "accurate (the fits' errors stay); give step >= "
+            f"{_MIN_STEP * edge:.3g}, or None for the default"
+        )
     source_tree = cKDTree(pts[sources])
     off, nearest_point = tree.query(current, k=1)
     if off > radius:

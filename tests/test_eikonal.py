@@ -356,6 +356,8 @@ def test_bad_path_input(ellipsoid, two_spheres):
         lmm.geodesic_path(points, rings, d, np.array([10.0, 10.0, 10.0]))
     with pytest.raises(ValueError, match="step"):
         lmm.geodesic_path(points, rings, d, 5, step=-1.0)
+    with pytest.raises(ValueError, match=r"step=1e-09 is below 0.001 of the mean ring edge"):
+        lmm.geodesic_path(points, rings, d, 5, step=1e-9)  # took hours: max_steps 8e9
     with pytest.raises(ValueError, match="k must be"):
         lmm.geodesic_path(points, rings, d, 5, k=3)
     with pytest.raises(ValueError, match="radius"):

@@ -100,6 +100,7 @@ REPAIR_NEIGHBOR_FRAME = 128  # open or uncertain in its plane, closed in one fro
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
+_FOLD_K = 48  # the neighbours whose ring normals give the plane of :func:`_close_folds`
 _TIE_TOL = 1e-9  # relative tolerance of the incircle test that counts as a tie
 _REACH_TOL = 1e-6  # a point this close (relative) to a ring's reach can tie with it
 # A cell that rings split differently is split alike where its two diagonals' opposite angle
@@ -1855,7 +1856,9 @@ def _separate_facing(pts, frames, ring: list, verts, tris, mask, normal, flip, r
     return _replace_rows(ring, redo, out, keep)
 
 
-def _retry_uncertain(pts, frames, ring: list, near, spacing, normal, flip, rebuild) -> np.ndarray:
+def _retry_uncertain(
+    pts, frames, ring: list, near, spacing, normal, flip, rebuild, find
+) -> np.ndarray:
     """Rebuild, in place on ``frames`` and ``ring``, the rings still open or not certain at
     ``k_max`` in better planes, and keep those that close (a closed one only if it keeps its
     nearest vertices). Returns the rows replaced.
@@ -1865,7 +1868,8 @@ def _retry_uncertain(pts, frames, ring: list, near, spacing, normal, flip, rebui
     normal at a hundred points of cheburashka): its projected ring opens, or takes long
     triangles across the feature whose circles no K can certify. The plane of the mean
     oriented ring normal of the certain, closed neighbours ``near`` ``(N, K)`` is better. A
-    ring still open there goes to :func:`_close_tips`. A genuine boundary stays open in both.
+    ring still open there goes to :func:`_close_tips`, and one still open after that to
+    :func:`_close_folds`. A genuine boundary stays open in all.
     ``spacing`` ``(N,)``: each point's mean distance to its 6 nearest points.
     """
     redo = np.flatnonzero(~ring[4])
@@ -1885,7 +1889,8 @@ def _retry_uncertain(pts, frames, ring: list, near, spacing, normal, flip, rebui
     near_lost = lost & (dist < spacing[redo, None])
     done = _replace_rows(ring, redo, out, ~out[2] & (ring[2][redo] | ~near_lost.any(axis=1)))
     tips = _close_tips(pts, frames, ring, near, redo[out[2] & ring[2][redo]], rebuild)
-    return np.concatenate([done, tips])
+    folds = _close_folds(pts, frames, ring, redo, find, normal, flip, rebuild)
+    return np.concatenate([done, tips, folds])
 
 
 def _close_tips(pts, frames, ring: list, near, rows, rebuild) -> np.ndarray:
@@ -1897,11 +1902,40 @@ def _close_tips(pts, frames, ring: list, near, rows, rebuild) -> np.ndarray:
     sharp tip: every neighbour lies on one side of any plane near the surface, in a cone about
     their mean direction, and across that axis they surround the tip.
     """
-    ends = ring[0][rows, 0], ring[0][rows, np.maximum(ring[1][rows] - 1, 0)]
-    rows = rows[(ring[1][rows] > 0) & ~ring[2][ends[0]] & ~ring[2][ends[1]]]
+    rows = _between_closed(ring, rows)
     towards = pts[near[rows]] - pts[rows, None]
     axis = (towards / np.linalg.norm(towards, axis=2, keepdims=True)).sum(axis=1)
     rows, out = _rebuild_across(frames, rows, axis, rebuild)
+    return rows if out is None else _replace_rows(ring, rows, out, ~out[2])
+
+
+def _between_closed(ring: list, rows: np.ndarray) -> np.ndarray:
+    """The open rings among ``rows`` whose two end vertices have closed rings."""
+    rows = rows[ring[2][rows]]
+    ends = ring[0][rows, 0], ring[0][rows, np.maximum(ring[1][rows] - 1, 0)]
+    return rows[(ring[1][rows] > 0) & ~ring[2][ends[0]] & ~ring[2][ends[1]]]
+
+
+def _close_folds(pts, frames, ring: list, rows, find, normal, flip, rebuild) -> np.ndarray:
+    """Rebuild, in place on ``frames`` and ``ring``, the open rings ``rows`` between closed
+    rings in the plane of the mean oriented ring normal of the closed, certain rings among
+    their ``_FOLD_K`` nearest points; keep those that close. Returns the rows replaced.
+
+    At a sharp edge whose one face is sampled sparsely near a point, the point's nearest
+    neighbours can all lie on the other face: its PCA plane is that face, onto which the first
+    face projects along the edge line through the point, so the ring stays open at any K (a
+    cube's edge point among i.i.d. samples of its faces). The planes of those neighbours and
+    their mean direction (:func:`_close_tips`) are that face too; over more points both faces
+    count, and the plane between them closes the ring.
+    """
+    rows = _between_closed(ring, rows)
+    if rows.size == 0:
+        return rows
+    near = find(pts[rows], min(_FOLD_K + 1, len(pts)))[1][:, 1:]
+    mean = np.einsum(
+        "mkd,mk->md", _rows(_oriented_units(normal, flip), near), (ring[4] & ~ring[2])[near]
+    )
+    rows, out = _rebuild_across(frames, rows, mean, rebuild)
     return rows if out is None else _replace_rows(ring, rows, out, ~out[2])
 
 
@@ -2185,7 +2219,7 @@ def build_rings(
             again = assemble(rebuilt, normal, always_vote=vote, pattern_now=False)
             verts, tris, mask, normal, flip, conflict, voted, pattern = again
         spacing = dist[:, 1:7].mean(axis=1)  # the k-d tree's distances, in leaf order
-        rebuilt = _retry_uncertain(pts, frames, ring, near, spacing, normal, flip, rebuild)
+        rebuilt = _retry_uncertain(pts, frames, ring, near, spacing, normal, flip, rebuild, find)
         if rebuilt.size:
             retried[rebuilt] |= REPAIR_NEIGHBOR_FRAME
             again = assemble(rebuilt, normal, always_vote=vote)

@@ -398,6 +398,39 @@ def test_sharp_tips_close(seed, given):
     assert abs(float(lmm.volume(points, rings)) / volume - 1) < 0.015
 
 
+def _cube_with_edges(seed: int, n_face: int = 6000, n_edge: int = 30) -> np.ndarray:
+    """i.i.d. points on the faces of the cube [-1, 1]^3, evenly spaced points on its edges
+    and its corners."""
+    rng = np.random.default_rng(seed)
+    axis, side = rng.integers(0, 3, n_face), rng.choice([-1.0, 1.0], n_face)
+    faces = rng.uniform(-1, 1, (n_face, 3))
+    faces[np.arange(n_face), axis] = side
+    t = np.linspace(-1, 1, n_edge + 2)[1:-1]
+    edges = []
+    for a in range(3):
+        for s1 in (-1.0, 1.0):
+            for s2 in (-1.0, 1.0):
+                edge = np.empty((n_edge, 3))
+                edge[:, a], edge[:, [b for b in range(3) if b != a]] = t, (s1, s2)
+                edges.append(edge)
+    corners = np.array([[x, y, z] for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], float)
+    return np.vstack([faces, *edges, corners])
+
+
+@pytest.mark.parametrize("seed, row", [(2, 6232), (3, 6130)])
+def test_sharp_edges_close(seed, row):
+    # In 6 of 40 such clouds an edge point's 12 nearest neighbours all lay on one face: its
+    # PCA plane was that face, the other face projected onto the edge line through the point,
+    # and its ring stayed open at K = 96, unflagged, so the volume was refused. So it did in
+    # the plane of those neighbours' ring normals and across their mean direction.
+    points = _cube_with_edges(seed)
+    rings = lmm.build_rings(points)
+    assert rings.closed
+    assert np.asarray(rings.repairs)[row] & lmm.REPAIR_NEIGHBOR_FRAME
+    assert abs(float(lmm.area(points, rings)) / 24 - 1) < 0.003
+    assert abs(float(lmm.volume(points, rings)) / 8 - 1) < 0.003
+
+
 def test_given_exact_normals_match_pca_on_a_sphere():
     points = lmm.random_sphere(4000, seed=2)
     pca = float(lmm.area(points, lmm.build_rings(points)))

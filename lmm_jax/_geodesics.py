@@ -152,6 +152,7 @@ def geodesic_path(
         raise ValueError(
             f"points has shape {pts.shape} but rings were built for {(rings.n_points, rings.dim)}"
         )
+    _validate.check_match(pts, rings)
     dist = np.asarray(distance)
     _validate.check_dtype("distance", dist.dtype, allow_int=True)
     dist = dist.astype(np.float64)

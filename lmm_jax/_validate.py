@@ -176,8 +176,46 @@ def kernel_points(points, rings):
             f"cloud, e.g. points / {big:.3g} (the rings do not depend on scale), and scale "
             "the results back"
         )
+    if big is not None:
+        check_match(points, rings)
     # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
     return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)
+
+
+_MATCH_POINTS = 50  # clouds this large are checked by check_match
+_MATCH_ROWS = 256  # rings sampled
+_MATCH_RATIO = 0.25  # median ring edge over the cloud's extent beyond which rings mismatch
+
+
+def check_match(points, rings) -> None:
+    """Refuse concrete ``points`` that the ``rings`` (of the same shape) were clearly not built
+    for: reordered, or another cloud. Their ring edges then join random points, as long as
+    the cloud is wide: the median of those of 256 evenly spread rings was 31-50% of the
+    rows' bounding box diagonal on a dozen permuted clouds (42 to 2930 points, R^3 and R^4),
+    against at most 17% for the clouds themselves (an icosphere of 42 points; 2% for spot).
+    Moved points (shape optimisation, scaling, rotation) keep short edges and pass; a few
+    swapped points are not detected. Costs a gather of 256 rows (zero-copy on the CPU)."""
+    if rings.n_points < _MATCH_POINTS:
+        return
+    p = np.asarray(points)
+    rows = np.linspace(0, rings.n_points - 1, _MATCH_ROWS).astype(np.int64)
+    # The extent of the rows, in any order of the points spread over the cloud (of all
+    # points it took 7 ms at 100k points, against 0.3 ms for the rest).
+    extent = float(np.linalg.norm(np.ptp(p[rows], axis=0)))
+    if extent == 0:
+        return
+    tri = np.asarray(rings.triangles)[rows]
+    edges = np.linalg.norm(p[tri[..., 1]] - p[tri[..., 0]], axis=-1)[
+        np.asarray(rings.triangle_mask)[rows]
+    ]
+    if edges.size and np.median(edges) > _MATCH_RATIO * extent:
+        raise ValueError(
+            f"points do not match rings: their ring edges are {np.median(edges):.3g} long "
+            f"(median), {np.median(edges) / extent:.0%} of the cloud's extent, as between "
+            "random points (the rings' own cloud has a few percent); were the points "
+            "reordered, or are they another cloud of the same shape? Rebuild the rings with "
+            "lmm_jax.build_rings(points)"
+        )
 
 
 def _magnitude(a) -> float | None:

@@ -154,6 +154,33 @@ def test_rings_used_with_a_different_cloud(cloud):
         lmm.area(np.concatenate([cloud, np.zeros((300, 1))], axis=1), rings)
 
 
+def test_rings_used_with_reordered_points(cloud):
+    # Same shape, so the shape check passed, and every result was silently garbage (the
+    # rings joined random points).
+    rings = lmm.build_rings(cloud)
+    d = lmm.distance(cloud, rings, 0)
+    reordered = cloud[np.random.default_rng(1).permutation(len(cloud))]
+    another = lmm.random_sphere(len(cloud), seed=4)
+    calls = (
+        lmm.area,
+        lmm.mass_matrix,
+        lmm.triangle_geometry,
+        lambda p, r: lmm.eigs(p, r, 3),
+        lambda p, r: lmm.distance(p, r, 0),
+        lambda p, r: lmm.geodesic_path(p, r, d, 5),
+    )
+    for points in (reordered, another, jnp.asarray(reordered)):
+        for fun in calls:
+            with pytest.raises(ValueError, match="points do not match rings.*reordered"):
+                fun(points, rings)
+    # Moved, not reordered: shape optimisation, and the invariances, keep the rings.
+    moved = 1e3 * cloud @ np.linalg.qr(np.random.default_rng(2).normal(size=(3, 3)))[0]
+    moved += 0.05 * np.random.default_rng(3).normal(size=cloud.shape) * 1e3
+    assert float(lmm.area(moved, rings)) > 0
+    # Under jit the values are not inspected.
+    assert np.isfinite(float(jax.jit(lmm.area)(jnp.asarray(reordered), rings)))
+
+
 def test_rings_of_the_wrong_type(cloud):
     for rings in (None, {}, cloud):
         for fun in (lmm.area, lmm.volume, lmm.mass_matrix, lmm.triangle_geometry):

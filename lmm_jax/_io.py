@@ -221,7 +221,12 @@ def _first_bad_line(path: Path, skip: int, delimiter: str | None) -> str | None:
                 continue
             fields = text.split(delimiter)
             if not _is_numeric_row(text, delimiter):
-                return f"line {number + 1} is not numeric: {line.strip()[:60]!r}"
+                shown = f"line {number + 1} is not numeric: {line.strip()[:60]!r}"
+                if any(not c.isprintable() and not c.isspace() for c in text):
+                    return shown + " (it holds control characters: is the file binary?)"
+                if delimiter and any(not f.strip() for f in fields):
+                    return shown + " (an empty field: a trailing or doubled comma?)"
+                return shown
             if width is None:
                 width = len(fields)
             elif len(fields) != width:

@@ -476,6 +476,16 @@ def _bad_files(tmp_path, points):
         lambda p: p.write_text("x,y,z\n0,0,1\n1,oops,2\n"),
     )
     add(
+        "commas.csv",
+        ["line 2 is not numeric", "an empty field: a trailing or doubled comma?"],
+        lambda p: p.write_text("0,0,1\n0,1,0,\n1,0,0\n"),
+    )
+    add(
+        "binary.xyz",
+        ["line 2 is not numeric", "control characters: is the file binary?"],
+        lambda p: p.write_bytes(b"0 0 1\n0 1\x00 0\n1 0 0\n"),
+    )
+    add(
         "ragged.txt",
         ["line 3 has 2 columns, earlier lines 3"],
         lambda p: p.write_text("0 0 1\n0 1 0\n1 0\n"),

@@ -12,12 +12,15 @@ neighbourhood than the surface, because the upwind distance map has first-order 
 vary from point to point, which a narrow fit turns into a wandering path (on i.i.d. random
 spheres in R^10 a 12-neighbour fit of both misses pi by up to 0.11%). Where a smooth fit cannot
 represent the distance, at its kinks, the path does not follow the fit: within the fit's reach
-of the source (a cone) it heads straight for the source, and where the fitted gradient is well
-below 1 (the cut locus: the antipode of a sphere's source, the ridge along a symmetric shape,
-where the fit would lead along the ridge) it goes straight on while that descends, or else
-towards the neighbour of steepest descent. Measured: pi within 0.015% on the paper's spheres and
-0.011% on random spheres in R^10; from the tail of spot (on its symmetry plane) 0.12% against
-7% when following the fit.
+of the source (a cone) it descends a fit of the squared distance, which is smooth there, and
+within the ring spacing it ends at the source; where the fitted gradient is below 0.95 (the
+cut locus: the antipode of a sphere's source, the ridge along a symmetric shape, where the fit
+would lead along the ridge) it goes straight on while that descends if it started there and
+has not left it yet, or else towards the neighbour of steepest descent. Measured: pi within
+0.015% on the paper's spheres and on random spheres in R^10 (worst of 3 seeds, 1004 to 16004
+points); from the tail of spot (on its symmetry plane) 0.09% against 7% when following the
+fit, and over 25 random pairs on spot within 1.6% of the exact polyhedral geodesic (10% when
+a path that ran into a ridge went straight on along it).
 This runs on the host (NumPy/SciPy): a path is a short sequence of small least-squares fits, not
 a kernel over the cloud, and it is not differentiated.
 """
@@ -34,7 +37,7 @@ from ._rings import Rings
 
 __all__ = ["geodesic_path"]
 
-_KINK = 0.9  # |grad d| of the fit below this: it straddles a kink of d (a ridge, a peak)
+_KINK = 0.95  # |grad d| of the fit below this: it straddles a kink of d (a ridge, a peak)
 _WIDTH = 4.0  # surface fit weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
 _MIN_STEP = 1e-3  # the smallest step, relative to the mean ring edge
 
@@ -82,7 +85,8 @@ class _Chart:
         rel = far - centre
         weights = np.sqrt(_wendland(np.linalg.norm(rel, axis=1) / radius))
         basis = _quadratic_basis(rel @ self.tangent) * weights[:, None]
-        self.d = np.linalg.lstsq(basis, far_values * weights, rcond=None)[0]  # (6,)
+        values = np.stack([far_values, far_values**2], axis=1) * weights[:, None]
+        self.d, self.d2 = np.linalg.lstsq(basis, values, rcond=None)[0].T  # (6,) each
 
     def point(self, uv: np.ndarray) -> np.ndarray:
         return self.centre + self.tangent @ uv + self.normal @ (_quadratic_basis(uv) @ self.z)
@@ -100,13 +104,14 @@ class _Chart:
         """``(d_x, d_y)`` of the fitted distance at the chart's centre."""
         return self.d[1:3]
 
-    def descent(self, uv: np.ndarray) -> tuple[np.ndarray, float]:
+    def descent(self, uv: np.ndarray, squared: bool = False) -> tuple[np.ndarray, float]:
         """``-G^{-1} grad d`` at ``uv`` in chart coordinates, scaled to unit length in the
         surface metric ``G``, and ``|grad_M d|`` (1 for a distance, less where the fit
         straddles a kink of it)."""
         bx, by = _basis_derivatives(uv)
         metric = self.metric(uv)
-        direction = -np.linalg.solve(metric, np.array([bx @ self.d, by @ self.d]))
+        coef = self.d2 if squared else self.d
+        direction = -np.linalg.solve(metric, np.array([bx @ coef, by @ coef]))
         size = float(np.sqrt(max(direction @ metric @ direction, 0.0)))
         return (direction / size if size > 0 else direction), size
 
@@ -138,8 +143,9 @@ def geodesic_path(
 
     Returns:
         float64 ``(m, n)`` polyline from ``start`` to the nearest source, its inner points on the
-        local MLS surfaces. Its length ``np.linalg.norm(np.diff(path, axis=0), axis=1).sum()``
-        approximates the geodesic distance. Not differentiable (a host computation).
+        local MLS surfaces; its last segment, to the source, is at most ``max(step, h)``. Its
+        length ``np.linalg.norm(np.diff(path, axis=0), axis=1).sum()`` approximates the
+        geodesic distance. Not differentiable (a host computation).
 
     Raises:
         ValueError: bad arguments, or ``start`` has infinite distance (not connected to a
@@ -213,10 +219,10 @@ def geodesic_path(
     if max_steps is None:
         max_steps = int(4 * d_start / step) + 100
     max_steps = _validate.integer("max_steps", max_steps, 1, 2**62)
-    path = [current]
+    path, smooth_seen = [current], False
     for _ in range(max_steps):
         gap, nearest = source_tree.query(current, k=1)
-        if gap <= step:
+        if gap <= max(step, edge):
             path.append(pts[sources[nearest]])
             return np.asarray(path)
         _, near = tree.query(current, k=k)
@@ -229,23 +235,30 @@ def geodesic_path(
             )
         chart = _Chart(current, pts[near], pts[far], dist[far], radius)
         direction, slope = chart.descent(np.zeros(2))
+        # Whether the path has left the kinks it may have started on (see below).
+        smooth_seen = smooth_seen or (slope > _KINK and gap > radius)
         if gap <= radius:
             # Within the fit's reach of the source the distance is a cone, which a quadratic
-            # fits badly; the geodesic is nearly straight there: head for the source.
-            uv = chart.unit((pts[sources[nearest]] - current) @ chart.tangent)
+            # fits badly; its square is smooth there (|x - s|^2 where flat): descend that.
+            towards = chart.descent(np.zeros(2), squared=True)[0]
+            uv = chart.descent(0.5 * step * towards, squared=True)[0]
         elif slope > _KINK:
             uv = chart.descent(0.5 * step * direction)[0]  # the midpoint rule
         else:
             # The fit straddles a kink of the distance, its cut locus (the far side of a
             # sphere, the ridge along a symmetric shape), where it is unreliable and on a
-            # ridge points along it. Keep going straight while that still descends, else leave
-            # down the steepest side, towards the neighbour of steepest descent.
+            # ridge points along it. From a start on the cut locus every way is a geodesic:
+            # keep going straight while that descends. A ridge met later is left down the
+            # steepest side, towards the neighbour of steepest descent (not one under the
+            # path: that gives no direction); going straight on there rode it along (a path
+            # on spot 10% long, where the distance map is 0.4% long).
             ahead = (current - path[-2]) @ chart.tangent if len(path) > 1 else np.zeros(2)
-            if ahead @ chart.gradient() < 0:
+            if not smooth_seen and ahead @ chart.gradient() < 0:
                 uv = chart.unit(ahead)
             else:
-                span = np.maximum(np.linalg.norm(pts[far] - current, axis=1), 0.5 * step)
-                down = far[np.argmin((dist[far] - chart.d[0]) / span)]
+                span = np.linalg.norm(pts[far] - current, axis=1)
+                rate = np.where(span > 0.25 * step, dist[far] - chart.d[0], np.inf)
+                down = far[np.argmin(rate / np.maximum(span, 0.5 * step))]
                 uv = chart.unit((pts[down] - current) @ chart.tangent)
         uv = step * uv
         current = chart.point(uv)

@@ -193,8 +193,33 @@ def test_path_from_the_cut_locus_of_a_real_shape():
     # The exact polyhedral geodesic on spot's mesh is 2.0116 (libigl's exact_geodesic); the
     # path measured 0.12% longer.
     assert abs(_path_length(path) / 2.0116 - 1) < 0.005
+    # Steps of the given length, the last (to the source) at most the mean ring edge h.
     steps = np.linalg.norm(np.diff(path, axis=0), axis=1)
-    assert steps.max() < 1.2 * np.median(steps)
+    assert steps[:-1].max() < 1.2 * np.median(steps) and steps[-1] <= 2.0 * np.median(steps)
+
+
+def test_path_converges_with_the_step_near_a_thin_part():
+    # Spot's head top (2878), whose far face lies 0.03-0.05 away, within the fits: heading
+    # straight for the source in tilted charts made the path from 2874 5.4% long at the
+    # default step, 22-25% at a quarter to a tenth of it, and at a twentieth it never arrived.
+    points = lmm.spot()
+    rings = lmm.build_rings(points)
+    d = lmm.distance(points, rings, 2878)
+    h = 0.04758  # the mean ring edge
+    exact = 0.21310  # the polyhedral geodesic on spot's mesh (libigl's exact_geodesic)
+    for step in (0.5 * h, 0.25 * h, 0.1 * h, 0.05 * h):
+        length = _path_length(lmm.geodesic_path(points, rings, d, 2874, step=step))
+        assert abs(length / exact - 1) < 0.035, step  # measured 3.1%, 2.5%, 0.9%, 1.4%
+
+
+def test_path_leaves_a_ridge_it_runs_into():
+    # From 98 back to 1624 on spot the path ran along a ridge of the distance map (its fit's
+    # gradient below 0.9 for 50 steps) and came out 10.3% long; the distance map there is
+    # 0.4% long.
+    points = lmm.spot()
+    rings = lmm.build_rings(points)
+    path = lmm.geodesic_path(points, rings, lmm.distance(points, rings, 1624), 98)
+    assert abs(_path_length(path) / 1.67492 - 1) < 0.02  # measured 1.0%
 
 
 def test_path_from_a_point_off_the_cloud(ico10):

@@ -16,7 +16,10 @@ of the source (a cone) it descends a fit of the squared distance, which is smoot
 within the ring spacing it ends at the source; where the fitted gradient is below 0.95 (the
 cut locus: the antipode of a sphere's source, the ridge along a symmetric shape, where the fit
 would lead along the ridge) it goes straight on while that descends if it started there and
-has not left it yet, or else towards the neighbour of steepest descent. Measured: pi within
+has not left it yet, or else towards the neighbour of steepest descent. Where the fits lead
+nowhere (the fitted distance falls by less than half the path's length over 8 steps: a dip of
+the fit at a crease), it goes down the rings, from point to neighbour of least distance, by
+the fit's reach, and goes on from there. Measured: pi within
 0.015% on the paper's spheres and on random spheres in R^10 (worst of 3 seeds, 1004 to 16004
 points); from the tail of spot (on its symmetry plane) 0.09% against 7% when following the
 fit, and over 25 random pairs on spot within 1.6% of the exact polyhedral geodesic (10% when
@@ -40,6 +43,7 @@ __all__ = ["geodesic_path"]
 _KINK = 0.95  # |grad d| of the fit below this: it straddles a kink of d (a ridge, a peak)
 _WIDTH = 4.0  # surface fit weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
 _MIN_STEP = 1e-3  # the smallest step, relative to the mean ring edge
+_STALL = 8  # steps over which the fitted distance must fall by half their length
 
 
 def _quadratic_basis(uv: np.ndarray) -> np.ndarray:
@@ -114,6 +118,22 @@ class _Chart:
         direction = -np.linalg.solve(metric, np.array([bx @ coef, by @ coef]))
         size = float(np.sqrt(max(direction @ metric @ direction, 0.0)))
         return (direction / size if size > 0 else direction), size
+
+
+def _down_the_rings(dist, nbrs, nmask, start: int, drop: float) -> list:
+    """Ring neighbours of least distance from ``start`` on, until the distance has dropped by
+    ``drop`` (or at a source): the way out where the fits lead nowhere. Every point's upwind
+    value came from ring neighbours of less distance, so each step descends; empty where
+    none does."""
+    down, i = [], start
+    while dist[i] > max(dist[start] - drop, 0.0):
+        ring = nbrs[i][nmask[i]]
+        j = ring[np.argmin(dist[ring])]
+        if not dist[j] < dist[i]:
+            break
+        down.append(j)
+        i = j
+    return down
 
 
 def geodesic_path(
@@ -219,7 +239,8 @@ def geodesic_path(
     if max_steps is None:
         max_steps = int(4 * d_start / step) + 100
     max_steps = _validate.integer("max_steps", max_steps, 1, 2**62)
-    path, smooth_seen = [current], False
+    nbrs, nmask = np.asarray(rings.neighbors), np.asarray(rings.neighbor_mask)
+    path, smooth_seen, fits = [current], False, []
     for _ in range(max_steps):
         gap, nearest = source_tree.query(current, k=1)
         if gap <= max(step, edge):
@@ -234,6 +255,16 @@ def geodesic_path(
                 "raise radius"
             )
         chart = _Chart(current, pts[near], pts[far], dist[far], radius)
+        # Steps down the fitted gradient lower the fitted distance by about their length; by
+        # less than half of it over _STALL steps, the fits lead nowhere (on cheburashka, 4 of
+        # 40 paths circled a dip of the fit at a crease, never arriving): go down the rings.
+        fits.append(chart.d[0])
+        if len(fits) > _STALL and fits[-1 - _STALL] - fits[-1] < 0.5 * _STALL * step:
+            down = _down_the_rings(dist, nbrs, nmask, near[0], radius)
+            if down:
+                path.extend(pts[down])
+                current, fits = pts[down[-1]], []
+                continue
         direction, slope = chart.descent(np.zeros(2))
         # Whether the path has left the kinks it may have started on (see below).
         smooth_seen = smooth_seen or (slope > _KINK and gap > radius)

@@ -222,6 +222,23 @@ def test_path_leaves_a_ridge_it_runs_into():
     assert abs(_path_length(path) / 1.67492 - 1) < 0.02  # measured 1.0%
 
 
+def test_way_down_the_rings(ico10):
+    # Where the fits lead nowhere the path goes down the rings: each step to a ring neighbour
+    # of less distance, to the source if asked, and no further than a local minimum.
+    from lmm_jax._geodesics import _down_the_rings
+
+    points, rings = ico10
+    d = np.asarray(lmm.distance(points, rings, 0))
+    nbrs, nmask = np.asarray(rings.neighbors), np.asarray(rings.neighbor_mask)
+    start = int(np.argmax(d))
+    down = _down_the_rings(d, nbrs, nmask, start, np.inf)
+    assert down[-1] == 0 and np.all(np.diff(d[[start, *down]]) < 0)
+    assert all(j in nbrs[i][nmask[i]] for i, j in zip([start, *down[:-1]], down, strict=True))
+    assert d[_down_the_rings(d, nbrs, nmask, start, 0.5)[-1]] <= d[start] - 0.5
+    flat = np.maximum(d, d[down[3]])  # no way down from there: it ends
+    assert _down_the_rings(flat, nbrs, nmask, start, np.inf) == down[:4]
+
+
 def test_path_from_a_point_off_the_cloud(ico10):
     points, rings = ico10
     d = lmm.distance(points, rings, int(np.argmax(points[:, 2])))

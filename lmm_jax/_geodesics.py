@@ -19,11 +19,13 @@ would lead along the ridge) it goes straight on while that descends if it starte
 has not left it yet, or else towards the neighbour of steepest descent. Where the fits lead
 nowhere (the fitted distance falls by less than half the path's length over 8 steps: a dip of
 the fit at a crease), it goes down the rings, from point to neighbour of least distance, by
-the fit's reach, and goes on from there. Measured: pi within
+the fit's reach, and goes on from there. A step whose surface fit bends away by more than
+the step (a quadratic extrapolated wildly) stays in the chart's plane. Measured: pi within
 0.015% on the paper's spheres and on random spheres in R^10 (worst of 3 seeds, 1004 to 16004
 points); from the tail of spot (on its symmetry plane) 0.09% against 7% when following the
-fit, and over 25 random pairs on spot within 1.6% of the exact polyhedral geodesic (10% when
-a path that ran into a ridge went straight on along it).
+fit; over 60 random pairs on spot a median of 0.13% and a worst of 2.4% against the exact
+polyhedral geodesic (22% before the last two rules, 10% when a path that ran into a ridge went
+straight on along it).
 This runs on the host (NumPy/SciPy): a path is a short sequence of small least-squares fits, not
 a kernel over the cloud, and it is not differentiated.
 """
@@ -292,7 +294,12 @@ def geodesic_path(
                 down = far[np.argmin(rate / np.maximum(span, 0.5 * step))]
                 uv = chart.unit((pts[down] - current) @ chart.tangent)
         uv = step * uv
+        # A surface fit that bends by more than the step over it extrapolates wildly (a
+        # step on spot jumped 0.11 off the surface, at a spacing of 0.048): the chart's plane.
+        move = chart.tangent @ uv
         current = chart.point(uv)
+        if np.linalg.norm(current - chart.centre - move) > step:
+            current = chart.centre + move
         path.append(current)
     raise RuntimeError(
         f"the path did not reach a source within max_steps={max_steps}; raise max_steps or check "

@@ -5,6 +5,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import lmm_jax as lmm
 
@@ -220,6 +221,17 @@ def test_path_leaves_a_ridge_it_runs_into():
     rings = lmm.build_rings(points)
     path = lmm.geodesic_path(points, rings, lmm.distance(points, rings, 1624), 98)
     assert abs(_path_length(path) / 1.67492 - 1) < 0.02  # measured 1.0%
+
+
+def test_path_does_not_follow_a_wild_surface_fit():
+    # From 339 back to 858 on spot a quadratic surface fit threw one step 0.11 off the
+    # surface (the spacing is 0.048), and the path came out 22% long.
+    points = lmm.spot()
+    rings = lmm.build_rings(points)
+    path = lmm.geodesic_path(points, rings, lmm.distance(points, rings, 858), 339)
+    assert abs(_path_length(path) / 0.84610 - 1) < 0.01  # measured 0.33%
+    off = cKDTree(points).query(path)[0]
+    assert off.max() < 0.048
 
 
 def test_way_down_the_rings(ico10):

@@ -238,7 +238,8 @@ def _load(
             raise ValueError(f"{option} names column {twice[0]} twice")
         return chosen
 
-    normal_cols, normals = [], None if args.normals == "pca" else file_normals
+    normals = None if args.normals == "pca" else file_normals  # a PLY file's own, or none
+    normal_cols = []
     if isinstance(args.normals, list):
         if Path(args.file).suffix.lower() == ".ply":
             raise ValueError(

@@ -69,8 +69,8 @@ def _wendland(q: np.ndarray) -> np.ndarray:
 
 class _Chart:
     """The MLS fit around one path point: a PCA frame and a quadratic fit of the surface's
-    normal offsets ``z(x, y)`` from the ``k`` nearest neighbours, and a quadratic fit of the
-    distance ``d(x, y)`` from all points within ``radius``."""
+    normal offsets ``z(x, y)`` from the ``k`` nearest neighbours, and quadratic fits of the
+    distance ``d(x, y)`` and of its square from all points within ``radius``."""
 
     def __init__(self, centre, near, far, far_values, radius):
         rel = near - centre
@@ -113,7 +113,8 @@ class _Chart:
     def descent(self, uv: np.ndarray, squared: bool = False) -> tuple[np.ndarray, float]:
         """``-G^{-1} grad d`` at ``uv`` in chart coordinates, scaled to unit length in the
         surface metric ``G``, and ``|grad_M d|`` (1 for a distance, less where the fit
-        straddles a kink of it)."""
+        straddles a kink of it); with ``squared``, of the fit of ``d^2`` (its size is then
+        about ``2 d``)."""
         bx, by = _basis_derivatives(uv)
         metric = self.metric(uv)
         coef = self.d2 if squared else self.d

@@ -1,6 +1,7 @@
 """Reading point clouds from files (used by the ``lmm-jax`` command).
 
-One entry point, :func:`read_points`, picks the reader from the file name's extension:
+Two entry points, :func:`read_points` and :func:`read_cloud` (which also returns a PLY file's
+normals), pick the reader from the file name's extension:
 
 - ``.npy``: a 2-D array;
 - ``.npz``: the array named ``points``, else the only 2-D array in the archive;
@@ -11,8 +12,8 @@ One entry point, :func:`read_points`, picks the reader from the file name's exte
 - ``.ply`` (ASCII, binary little- and big-endian): the ``x``, ``y``, ``z`` properties of the
   ``vertex`` element, in whatever order and among whatever other properties the file has, and
   its normals when it has all three of ``nx``, ``ny``, ``nz`` (or ``normal_x``, ...). Read here,
-  not with ``meshio``, which ignored the property names (a file listing ``z`` first came out
-  rotated) and dropped the normals.
+  not with ``meshio``, which failed on files whose properties were not in x, y, z order and
+  dropped the normals.
 - ``.obj``, ``.off``: the vertices of a mesh, read with ``meshio`` (the optional extra ``io``:
   ``pip install "lmm-jax[io]"``). Of an OBJ ``v`` line, x, y and z are taken (a fourth value is
   a weight, or three more a colour).

@@ -208,10 +208,11 @@ def check_match(points, rings) -> None:
     edges = np.linalg.norm(p[tri[..., 1]] - p[tri[..., 0]], axis=-1)[
         np.asarray(rings.triangle_mask)[rows]
     ]
-    if edges.size and np.median(edges) > _MATCH_RATIO * extent:
+    median = float(np.median(edges)) if edges.size else 0.0
+    if median > _MATCH_RATIO * extent:
         raise ValueError(
-            f"points do not match rings: their ring edges are {np.median(edges):.3g} long "
-            f"(median), {np.median(edges) / extent:.0%} of the cloud's extent, as between "
+            f"points do not match rings: their ring edges are {median:.3g} long "
+            f"(median), {median / extent:.0%} of the cloud's extent, as between "
             "random points (the rings' own cloud has a few percent); were the points "
             "reordered, or are they another cloud of the same shape? Rebuild the rings with "
             "lmm_jax.build_rings(points)"

@@ -16,16 +16,18 @@ of the source (a cone) it descends a fit of the squared distance, which is smoot
 within the ring spacing it ends at the source; where the fitted gradient is below 0.95 (the
 cut locus: the antipode of a sphere's source, the ridge along a symmetric shape, where the fit
 would lead along the ridge) it goes straight on while that descends if it started there and
-has not left it yet, or else towards the neighbour of steepest descent. Where the fits lead
-nowhere (the fitted distance falls by less than half the path's length over 8 steps: a dip of
-the fit at a crease), it goes down the rings, from point to neighbour of least distance, by
-the fit's reach, and goes on from there. A step whose surface fit bends away by more than
+has not left it yet, or else towards the neighbour of steepest descent, or where the gradient
+is below 0.6 down the rings, from point to ring neighbour of least distance, by a step. Where
+the fits lead nowhere (the fitted distance falls by less than half the path's
+length over 8 steps: a dip of the fit at a crease), it goes down the rings by the fit's reach,
+and goes on from there. A step whose surface fit bends away by more than
 the step (a quadratic extrapolated wildly) stays in the chart's plane. Measured: pi within
 0.015% on the paper's spheres and on random spheres in R^10 (worst of 3 seeds, 1004 to 16004
 points); from the tail of spot (on its symmetry plane) 0.09% against 7% when following the
-fit; over 60 random pairs on spot a median of 0.13% and a worst of 2.4% against the exact
-polyhedral geodesic (22% before the last two rules, 10% when a path that ran into a ridge went
-straight on along it).
+fit; over 60 random pairs on spot a median of 0.13%, a mean of 0.25% and a worst of 2.4%
+against the exact polyhedral geodesic (22% before the last two rules, 10% when a path that ran
+into a ridge went straight on along it), on cheburashka (creases, touching parts) a median of
+1.1% over 40 pairs (4.2%, and 7 never arrived, before these rules).
 This runs on the host (NumPy/SciPy): a path is a short sequence of small least-squares fits, not
 a kernel over the cloud, and it is not differentiated.
 """
@@ -43,6 +45,7 @@ from ._rings import Rings
 __all__ = ["geodesic_path"]
 
 _KINK = 0.95  # |grad d| of the fit below this: it straddles a kink of d (a ridge, a peak)
+_CREASE = 0.6  # |grad d| of the fit below this, met after the start: down the rings
 _WIDTH = 4.0  # surface fit weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
 _MIN_STEP = 1e-3  # the smallest step, relative to the mean ring edge
 _STALL = 8  # steps over which the fitted distance must fall by half their length
@@ -282,13 +285,22 @@ def geodesic_path(
             # The fit straddles a kink of the distance, its cut locus (the far side of a
             # sphere, the ridge along a symmetric shape), where it is unreliable and on a
             # ridge points along it. From a start on the cut locus every way is a geodesic:
-            # keep going straight while that descends. A ridge met later is left down the
-            # steepest side, towards the neighbour of steepest descent (not one under the
-            # path: that gives no direction); going straight on there rode it along (a path
-            # on spot 10% long, where the distance map is 0.4% long).
+            # keep going straight while that descends. A ridge met later is left towards the
+            # neighbour of steepest descent (not one under the path: that gives no
+            # direction); going straight on rode it along (a path on spot 10% long, where the
+            # distance map is 0.4% long). Where the fit's gradient is below _CREASE that
+            # zigzagged across creases: down the rings by a step instead (on cheburashka
+            # paths 1.35% long at the median, not 1.09%; at all kinks, spot's paths 0.30%
+            # long on average, not 0.25%).
             ahead = (current - path[-2]) @ chart.tangent if len(path) > 1 else np.zeros(2)
+            crease = smooth_seen and slope < _CREASE
+            down = _down_the_rings(dist, nbrs, nmask, near[0], step) if crease else []
             if not smooth_seen and ahead @ chart.gradient() < 0:
                 uv = chart.unit(ahead)
+            elif down:
+                path.extend(pts[down])
+                current, fits = pts[down[-1]], []
+                continue
             else:
                 span = np.linalg.norm(pts[far] - current, axis=1)
                 rate = np.where(span > 0.25 * step, dist[far] - chart.d[0], np.inf)

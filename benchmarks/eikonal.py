@@ -775,6 +775,81 @@ def section_shapes(data_dir: Path) -> dict:
     return {"key": "real_shapes", "markdown": "\n".join(text), "raw": raw}
 
 
+PATH_PAIRS = {"spot": 60, "cheburashka": 40}  # random (source, start) pairs of section 4b
+PATH_SEED = 1
+
+
+def section_shape_paths(data_dir: Path) -> dict:
+    """Traced paths between random vertex pairs against exact polyhedral geodesics."""
+    import igl
+
+    import lmm_jax as lmm
+
+    head = "### 4b. Real shapes: geodesic paths against exact polyhedral geodesics"
+    loaded = {name: load_shape(name, data_dir) for name in SHAPES}
+    if not any(loaded.values()):
+        return base.missing_data("shape_paths", head, data_dir)
+    raw, rows = [], []
+    for name, shape in loaded.items():
+        if shape is None:
+            continue
+        v, f, _ = shape
+        rings = lmm.build_rings(v)
+        pairs = np.random.default_rng(PATH_SEED).integers(0, len(v), (PATH_PAIRS[name], 2))
+        r: dict = {"name": name, "pairs": []}
+        for src, start in pairs.tolist():
+            exact = float(
+                igl.exact_geodesic(v, f, np.array([src]), np.array([], np.int64),
+                                   np.array([start]), np.array([], np.int64))[0]
+            )  # fmt: skip
+            d = our_distance(v, rings, src)
+            p: dict = {"source": src, "start": start, "exact": exact, "d_start": float(d[start])}
+            path, p["seconds"] = timed(lmm.geodesic_path, v, rings, d, start)
+            p["length"] = path if isinstance(path, str) else path_length(path)
+            r["pairs"].append(p)
+        ok = [p for p in r["pairs"] if not isinstance(p["length"], str)]
+        err = np.abs([p["length"] / p["exact"] - 1 for p in ok])
+        dmap = np.abs([p["d_start"] / p["exact"] - 1 for p in r["pairs"] if p["exact"] > 0])
+        rows.append(
+            [
+                name,
+                len(r["pairs"]),
+                base.pct(float(np.median(dmap)), 2),
+                base.pct(float(np.median(err)), 2),
+                base.pct(float(np.mean(err)), 2),
+                base.pct(float(np.max(err)), 1),
+                int(np.sum(err > 0.02)),
+                len(r["pairs"]) - len(ok),
+            ]
+        )
+        raw.append(r)
+        print(f"  paths {name}: {rows[-1]}", file=sys.stderr, flush=True)
+    text = [
+        head,
+        "",
+        f"Random vertex pairs (`np.random.default_rng({PATH_SEED}).integers(0, N, (P, 2))`): "
+        "the distance map from the first (`lmm.distance`, defaults), then "
+        "`lmm.geodesic_path(points, rings, d, start)` (defaults) from the second. Relative "
+        f"errors |length - exact| / exact against `{IGL_EXACT}` on the shape's own mesh; the "
+        "distance map's own error at the start for comparison.",
+        "",
+        md_table(
+            [
+                "shape",
+                "pairs",
+                "distance map, median",
+                "path, median",
+                "path, mean",
+                "path, worst",
+                "paths over 2%",
+                "no path",
+            ],
+            rows,
+        ),
+    ]
+    return {"key": "shape_paths", "markdown": "\n".join(text), "raw": raw}
+
+
 # ------------------------------------------------------------------------------------------
 # Workers (5 and 6): each measurement in a fresh subprocess
 
@@ -1289,6 +1364,7 @@ def main(argv=None) -> int:
         ("t2_random", lambda: section_t2_random(args.quick)),
         ("accuracy_random_sphere", lambda: section_accuracy(args.quick, args.out)),
         ("real_shapes", lambda: section_shapes(args.data)),
+        ("shape_paths", lambda: section_shape_paths(args.data)),
         ("methods", lambda: section_methods(args.quick, state)),
         ("speed", lambda: section_speed(args.quick, state)),
     ]

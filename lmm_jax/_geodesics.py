@@ -178,12 +178,8 @@ def geodesic_path(
             source).
         RuntimeError: the source was not reached within ``max_steps``.
     """
-    _validate.check_rings(rings)
     pts = _validate.host_points(points)
-    if pts.shape != (rings.n_points, rings.dim):
-        raise ValueError(
-            f"points has shape {pts.shape} but rings were built for {(rings.n_points, rings.dim)}"
-        )
+    _validate.check_shape(pts, rings)
     _validate.check_match(pts, rings)
     dist = np.asarray(distance)
     _validate.check_dtype("distance", dist.dtype, allow_int=True)
@@ -261,17 +257,22 @@ def geodesic_path(
                 "raise radius"
             )
         chart = _Chart(current, pts[near], pts[far], dist[far], radius)
-        # Steps down the fitted gradient lower the fitted distance by about their length; by
-        # less than half of it over _STALL steps, the fits lead nowhere (on cheburashka, 4 of
-        # 40 paths circled a dip of the fit at a crease, never arriving): go down the rings.
-        fits.append(chart.d[0])
-        if len(fits) > _STALL and fits[-1 - _STALL] - fits[-1] < 0.5 * _STALL * step:
-            down = _down_the_rings(dist, nbrs, nmask, near[0], radius)
-            if down:
-                path.extend(pts[down])
-                current, fits = pts[down[-1]], []
-                continue
         direction, slope = chart.descent(np.zeros(2))
+        # Down the rings, from point to ring neighbour of least distance, where the fits
+        # mislead. Steps down the fitted gradient lower the fitted distance by about their
+        # length; by less than half of it over _STALL steps the fits lead nowhere (on
+        # cheburashka, 4 of 40 paths circled a dip of the fit at a crease, never arriving): by
+        # the fit's reach. At a crease met after the start (the fit's gradient below _CREASE,
+        # see the kinks below), by a step.
+        fits.append(chart.d[0])
+        stalled = len(fits) > _STALL and fits[-1 - _STALL] - fits[-1] < 0.5 * _STALL * step
+        crease = smooth_seen and slope < _CREASE and gap > radius
+        drop = radius if stalled else step if crease else 0.0
+        down = _down_the_rings(dist, nbrs, nmask, near[0], drop) if drop else []
+        if down:
+            path.extend(pts[down])
+            current, fits = pts[down[-1]], []
+            continue
         # Whether the path has left the kinks it may have started on (see below).
         smooth_seen = smooth_seen or (slope > _KINK and gap > radius)
         if gap <= radius:
@@ -289,18 +290,12 @@ def geodesic_path(
             # neighbour of steepest descent (not one under the path: that gives no
             # direction); going straight on rode it along (a path on spot 10% long, where the
             # distance map is 0.4% long). Where the fit's gradient is below _CREASE that
-            # zigzagged across creases: down the rings by a step instead (on cheburashka
+            # zigzagged across creases, which go down the rings instead (above: on cheburashka
             # paths 1.35% long at the median, not 1.09%; at all kinks, spot's paths 0.30%
             # long on average, not 0.25%).
             ahead = (current - path[-2]) @ chart.tangent if len(path) > 1 else np.zeros(2)
-            crease = smooth_seen and slope < _CREASE
-            down = _down_the_rings(dist, nbrs, nmask, near[0], step) if crease else []
             if not smooth_seen and ahead @ chart.gradient() < 0:
                 uv = chart.unit(ahead)
-            elif down:
-                path.extend(pts[down])
-                current, fits = pts[down[-1]], []
-                continue
             else:
                 span = np.linalg.norm(pts[far] - current, axis=1)
                 rate = np.where(span > 0.25 * step, dist[far] - chart.d[0], np.inf)

@@ -1873,11 +1873,7 @@ def _retry_uncertain(
     ``spacing`` ``(N,)``: each point's mean distance to its 6 nearest points.
     """
     redo = np.flatnonzero(~ring[4])
-    nb = near[redo]
-    mean = np.einsum(
-        "mkd,mk->md", _rows(_oriented_units(normal, flip), nb), (ring[4] & ~ring[2])[nb]
-    )
-    redo, out = _rebuild_across(frames, redo, mean, rebuild)
+    redo, out = _rebuild_across(frames, redo, _closed_mean(ring, normal, flip, near[redo]), rebuild)
     if out is None:
         return redo
     # A closed ring must keep its vertices nearer than the mean distance to the 6 nearest
@@ -1909,6 +1905,13 @@ def _close_tips(pts, frames, ring: list, near, rows, rebuild) -> np.ndarray:
     return rows if out is None else _replace_rows(ring, rows, out, ~out[2])
 
 
+def _closed_mean(ring: list, normal, flip, near) -> np.ndarray:
+    """The sum of the oriented ring normals of the closed, certain rings among ``near``
+    ``(M, K)``: the direction of their mean."""
+    closed = ring[4] & ~ring[2]
+    return np.einsum("mkd,mk->md", _rows(_oriented_units(normal, flip), near), closed[near])
+
+
 def _between_closed(ring: list, rows: np.ndarray) -> np.ndarray:
     """The open rings among ``rows`` whose two end vertices have closed rings."""
     rows = rows[ring[2][rows]]
@@ -1932,10 +1935,7 @@ def _close_folds(pts, frames, ring: list, rows, find, normal, flip, rebuild) -> 
     if rows.size == 0:
         return rows
     near = find(pts[rows], min(_FOLD_K + 1, len(pts)))[1][:, 1:]
-    mean = np.einsum(
-        "mkd,mk->md", _rows(_oriented_units(normal, flip), near), (ring[4] & ~ring[2])[near]
-    )
-    rows, out = _rebuild_across(frames, rows, mean, rebuild)
+    rows, out = _rebuild_across(frames, rows, _closed_mean(ring, normal, flip, near), rebuild)
     return rows if out is None else _replace_rows(ring, rows, out, ~out[2])
 
 

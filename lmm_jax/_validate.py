@@ -134,6 +134,17 @@ def check_rings(rings) -> None:
         )
 
 
+def check_shape(points, rings) -> None:
+    """``rings`` a :class:`Rings` built for a cloud of the shape of ``points``."""
+    check_rings(rings)
+    expected = (rings.n_points, rings.dim)
+    if tuple(points.shape) != expected:
+        raise ValueError(
+            f"points has shape {tuple(points.shape)} but rings were built for a cloud of shape "
+            f"{expected}; rebuild them with lmm_jax.build_rings(points)"
+        )
+
+
 def kernel_points(points, rings):
     """Validate ``points`` against ``rings`` in a JAX kernel; returns a floating JAX array.
 
@@ -151,13 +162,7 @@ def kernel_points(points, rings):
             f"points must be float32 or float64 in the kernels, got {points.dtype}; cast it, "
             "e.g. points.astype(np.float64)"
         )
-    check_rings(rings)
-    expected = (rings.n_points, rings.dim)
-    if tuple(points.shape) != expected:
-        raise ValueError(
-            f"points has shape {tuple(points.shape)} but rings were built for a cloud of shape "
-            f"{expected}; rebuild them with lmm_jax.build_rings(points)"
-        )
+    check_shape(points, rings)
     big = _magnitude(points)
     if big is not None and not np.isfinite(big):
         raise ValueError(

@@ -48,6 +48,12 @@ ring normal is more than 90 degrees from its own, and that faces it across the o
 rebuilt in the plane of its own ring normal and without such points, and the rings are
 oriented again; this repeats until no ring changes.
 
+Parts inside out (R^3). Rings across such a gap can also agree on a part turned inside out,
+with no ring to show it. Where a PCA neighbourhood is thick (it reaches both faces), the first
+orientation is checked against the ray votes of a sample of rings, and each later one against
+the signs of the rings it kept; all rings vote where either check fails (see
+:func:`_orient_rings`).
+
 Sharp features (R^3). Where a feature is sharper than the sampling (an ear's rim, a fingertip),
 the PCA plane can be far from the surface, and the ring opens or takes long triangles that no K
 certifies. Once the rings are oriented, such rings are rebuilt in the plane of the mean ring
@@ -153,6 +159,18 @@ _FACING_ROUNDS = 4
 # counting a third of the hits, 3000 points each).
 _SAME_HEIGHT = 0.05
 _VOTE_ROUNDS = 50  # cap of the majority rounds that reconcile ray votes with shared triangles
+# Rings whose ray votes check a consistent orientation, and the share of them that may disagree
+# on a clean surface (see :func:`_orient_rings`). Of all rings' votes none disagreed on spot, a
+# torus, an ellipsoid or 16k random sphere points, 0.3% on cheburashka and on a 0.05-thin
+# pancake and 1.6% on a sphere with noise of a fifth of its spacing; 25% where a small sphere
+# came out inside out.
+_VOTE_SAMPLE = 1024
+_VOTE_NOISE = 0.005
+# A PCA neighbourhood is thick where its spread off the plane exceeds this (the square root of
+# the ratio of the smallest to the largest eigenvalue in R^3). Measured at the 12 nearest
+# points: at most 0.015 on 100k random unit-sphere points, 0.145 on 500, 0.11 on a torus and a
+# random ellipsoid; 0.7-0.9 where a small sphere lies 0.01-0.1 from a large one.
+_THICK = 0.25
 _ONE_KEY = 2**21  # below this many points one integer key orders triples (n**3 < 2**63)
 
 
@@ -399,14 +417,17 @@ def _pool(name: str, workers: int) -> ThreadPoolExecutor:
 # Frames
 
 
-def _pca_frames(points: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _pca_frames(points: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Local PCA (eq. 1): ``(N, n, 2)`` orthonormal bases of the tangent planes, spanned by the
-    eigenvectors of the two largest eigenvalues of each neighbourhood's covariance, and
-    ``(N,)`` whether the neighbourhood is collinear (no tangent plane; its basis is arbitrary).
+    eigenvectors of the two largest eigenvalues of each neighbourhood's covariance, ``(N,)``
+    whether the neighbourhood is collinear (no tangent plane; its basis is arbitrary), and
+    ``(N,)`` whether it is thick: its spread off the plane, the third largest eigenvalue, is
+    above ``_THICK**2`` times the largest.
     """
     n_pts, dim = points.shape
     if dim == 2:  # a planar domain: its own tangent plane
-        return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy(), np.zeros(n_pts, bool)
+        flat = np.zeros(n_pts, bool)
+        return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy(), flat, flat
 
     coords = np.ascontiguousarray(points.T)
 
@@ -429,7 +450,8 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.nda
     # their sum, the trace less the largest, to rounding.
     off_axis = evals[:, :-1].sum(axis=1)
     collinear = off_axis < 1e-10 * np.maximum(evals[:, -1], np.finfo(float).tiny)
-    return np.concatenate([p[1] for p in parts]), collinear
+    thick = evals[:, -3] > _THICK**2 * evals[:, -1]
+    return np.concatenate([p[1] for p in parts]), collinear, thick
 
 
 def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
@@ -537,7 +559,13 @@ def _ring_flatness(points: np.ndarray, tris: np.ndarray, mask: np.ndarray) -> np
 
 
 def _orient_rings(
-    points, tris, mask, frames_oriented: bool = False, votes=None, always_vote: bool = False
+    points,
+    tris,
+    mask,
+    frames_oriented: bool = False,
+    votes=None,
+    when: str = "disagree",
+    prior=None,
 ):
     """Choose each ring's orientation so that rings sharing a triangle traverse it alike.
 
@@ -554,14 +582,19 @@ def _orient_rings(
     that cross a gap thinner than the sampling tie the two faces together, and on cheburashka
     a whole ear came out inward with only 78 disagreeing pairs to show for it. ``votes(t)``,
     if given, returns from the ring triangles listed once ``t`` (:func:`_unique_triangles`)
-    an absolute opinion per ring (+1 keep, -1 reverse, 0 none; see :func:`_ray_votes`); then
-    the signs are also improved by majority rounds, each ring taking the sign its vote and its
-    neighbours' shared triangles favour, and kept if that disagrees less, counting triangles
-    and votes alike; with ``always_vote`` also where all rings agree (rings rebuilt after a
-    first pass that needed the votes can agree on a part turned inside out). Returns
-    ``(flip, conflict, labels, voted)``: rings to reverse, rings that still disagree with a
-    neighbour (non-orientable surface or inconsistent rings), the connected component of each
-    point, and the rings whose side the votes decided against the propagated signs.
+    an absolute opinion per ring (+1 keep, -1 reverse, 0 none; see :func:`_ray_votes`), and
+    ``votes(t, rows)`` that of the rings ``rows`` alone (:meth:`_RayVotes.sample`). Where
+    rings disagree the signs are also improved by majority rounds, each ring taking the sign
+    its vote and its neighbours' shared triangles favour, and kept if that disagrees less,
+    counting triangles and votes alike. ``when="always"`` does so also where all rings agree
+    (rings rebuilt after a first pass that needed the votes can agree on a part turned inside
+    out), and ``when="check"`` where the votes of a sample of rings disagree among themselves
+    (see ``_VOTE_SAMPLE``) or, given the signs ``prior`` (+1 keep, -1 reverse, 0 rebuilt
+    since) of a pass that passed that check, where a part of the rings kept since turns over
+    against the rest. Returns ``(flip, conflict, labels, voted, checked)``: rings to
+    reverse, rings that still disagree with a neighbour (non-orientable surface or
+    inconsistent rings), the connected component of each point, the rings whose side the
+    votes decided against the propagated signs, and whether the sample called for the votes.
     """
     n_pts = points.shape[0]
     (t0, t1, t2), sets, order, first = _triangle_groups(tris, mask, n_pts)
@@ -620,8 +653,31 @@ def _orient_rings(
     if frames_oriented and np.count_nonzero(rel < 0) <= np.count_nonzero(bad):
         sign, bad = np.ones(n_pts), rel < 0
     voted = np.zeros(n_pts, bool)
-    if votes is not None and (bad.any() or always_vote):
-        vote = votes(_rows(np.stack(sets, axis=1), order[first]))
+    if votes is not None and (bad.any() or when != "disagree"):
+        t = _rows(np.stack(sets, axis=1), order[first])
+    checked = False
+    if votes is not None and when == "check" and not bad.any():
+        # Rings can agree on a part turned inside out: one joined to the rest only by rings
+        # across a gap below the spacing (a small sphere 0.05 from a large one), with nothing
+        # to show for it. The votes of a sample of rings spread over the cloud (the k-d tree's
+        # leaf order) look for such a part: where the sample of a component disagrees with
+        # itself beyond the noise of clean surfaces, all rings vote. After a pass that passed
+        # the check, its signs stand in for the votes of the rings not rebuilt since: a
+        # combinatorial test, with no noise.
+        if prior is None:
+            rows = np.arange(0, n_pts, -(-n_pts // _VOTE_SAMPLE))
+            said, noise = votes(t, rows) * sign[rows], _VOTE_NOISE
+        else:
+            rows = np.flatnonzero(prior)
+            said, noise = prior[rows] * sign[rows], 0.0
+        agree_n = np.bincount(labels[rows], said > 0, n_comp)
+        disagree_n = np.bincount(labels[rows], said < 0, n_comp)
+        minority = np.minimum(agree_n, disagree_n)
+        checked = bool(
+            (minority >= np.maximum(1 + (noise > 0), noise * (agree_n + disagree_n))).any()
+        )
+    if votes is not None and (bad.any() or checked or when == "always"):
+        vote = votes(t)
 
         def cost(s):  # shared triangles and votes that disagree with the signs s
             return np.count_nonzero(s[a] * s[b] * rel < 0) + np.count_nonzero(vote * s < 0)
@@ -642,7 +698,7 @@ def _orient_rings(
     conflict = np.zeros(n_pts, bool)
     conflict[a[bad]] = True
     conflict[b[bad]] = True
-    return sign < 0, conflict, labels, voted
+    return sign < 0, conflict, labels, voted, checked
 
 
 def _ray_votes(
@@ -766,6 +822,39 @@ class _RayVotes:
             votes[rays] += np.where(sign, raw[rays], -raw[rays])
         self.last = listed, new_state
         return np.sign(votes)
+
+    def sample(self, normal, t, rows) -> np.ndarray:
+        """The votes of the rings ``rows`` alone, by their rays along the one coordinate axis
+        within 60 degrees of most of their normals ``normal`` ``(N, 3)``, cast against the
+        triangles of ``t`` whose bounding boxes meet those rays' columns: a check (see
+        :func:`_orient_rings`) that costs a few per cent of the full votes. The state of later
+        calls is left as it is."""
+        points, n = self.points, normal[rows]
+        length = np.linalg.norm(n, axis=1, keepdims=True)
+        steep = (np.abs(n) >= 0.5 * length) & (length > 0)
+        d = int(np.argmax(steep.sum(axis=0)))
+        rays, up = rows[steep[:, d]], n[steep[:, d], d] > 0
+        edge = float(np.median(np.linalg.norm(points[t[::8, 1]] - points[t[::8, 0]], axis=1)))
+        grid = _Grid(points, d, 2 * edge)
+        while grid.span[0] * grid.span[1] > 4 * len(points):  # a dense map of the columns
+            grid = _Grid(points, d, 2 * grid.cell)
+        hit = np.zeros(grid.span[0] * grid.span[1], bool)
+        hit[grid.key(_rows(points, rays))] = True
+        v = _rows(points, t)
+        lo_u, lo_w, hi_u, hi_w = (
+            np.floor(x / grid.cell).astype(np.int64) - grid.base[i % 2]
+            for i, x in enumerate(_boxes(v, grid.plane))
+        )
+        # A bounding box at most two columns wide meets a column of a ray at a corner.
+        span = grid.span[1]
+        near = (hi_u - lo_u > 1) | (hi_w - lo_w > 1)
+        for a, b in itertools.product((lo_u, hi_u), (lo_w, hi_w)):
+            near |= hit.take(a * span + b)
+        cand = np.flatnonzero(near)
+        raw = _Columns.build(points, t[cand], edge, d, v=v[cand]).votes(rays)
+        votes = np.zeros(rows.size, np.int64)
+        votes[steep[:, d]] = np.where(up, raw, -raw)
+        return votes
 
 
 def _triangle_groups(tris, mask, n_pts: int):
@@ -1792,7 +1881,7 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     # and keep the rings that close.
     redo = np.flatnonzero(ring[2])
     if redo.size:
-        pca, collinear = _pca_frames(pts, knn[redo])
+        pca, collinear, _ = _pca_frames(pts, knn[redo])
         redo, pca = redo[~collinear], pca[~collinear]
     if redo.size:
         turned = np.einsum("md,md->m", np.cross(pca[:, :, 0], pca[:, :, 1]), given[redo]) < 0
@@ -1804,7 +1893,7 @@ def _repair_with_normals(pts, given, frames, knn, ring: list, rebuild) -> np.nda
     # vertex facing away, without such candidates. Other rings cannot change (dropping points
     # that are not ring vertices keeps the hull), and a ring that would open keeps its form.
     tris, mask = _triangles_from_rings(ring[0], ring[1], ring[2])
-    flip, _, labels, _ = _orient_rings(pts, tris, mask)
+    flip, _, labels, _, _ = _orient_rings(pts, tris, mask)
     flipped = np.bincount(labels, weights=flip) / np.bincount(labels)
     if np.any(np.minimum(flipped, 1 - flipped) > 0.01):
         return retried
@@ -2127,7 +2216,7 @@ def build_rings(
             "e.g. points = np.unique(points, axis=0)"
         )
     if normals is None:
-        frames, collinear = _pca_frames(pts, idx[:, : kp + 1])
+        frames, collinear, thick = _pca_frames(pts, idx[:, : kp + 1])
         if collinear.any():
             raise ValueError(
                 f"degenerate neighbourhoods: the {kp} nearest neighbours of "
@@ -2139,6 +2228,7 @@ def build_rings(
     else:
         given = _validate.host_normals(normals, pts.shape)[order]
         frames = _normal_frames(given)
+        thick = np.ones(1, bool)  # nothing measured: check
 
     def rebuild(todo, facing=None, cos_min=_FACING, exterior=False, cap=k_max):
         return _adaptive_rings(
@@ -2172,10 +2262,10 @@ def build_rings(
 
     ray_votes = _RayVotes(pts)
 
-    def assemble(rebuilt=None, normal=None, always_vote=False, pattern_now=True):
+    def assemble(rebuilt=None, normal=None, when="disagree", pattern_now=True, before=None):
         # ``rebuilt``: the rows replaced since the last assembly, whose ring normals were
-        # ``normal``. The lists are copied: the passes below replace rows of ring[0] while the
-        # pattern may be read.
+        # ``normal`` and orientation ``before``. The lists are copied: the passes below
+        # replace rows of ring[0] while the pattern may be read.
         verts = ring[0][:, : max(int(ring[1].max()), 1)].copy()
         count, is_open = ring[1], ring[2]
         # The mask depends on the counts only, so it holds after reversal.
@@ -2193,37 +2283,53 @@ def build_rings(
             normal[rebuilt] = _ring_normals(pts, _rows(tris, rebuilt), rebuilt)
         elif dim == 3:
             normal = _ring_normals(pts, tris)
-        flip, conflict, labels, voted = _orient_rings(
+
+        prior = None
+        if before is not None:  # the signs of the rings kept since
+            prior = np.where(before, -1, 1)
+            prior[rebuilt] = 0
+
+        def votes(t, rows=None):  # of all rings, or of the rings ``rows`` alone
+            if rows is None:
+                return ray_votes(tris, mask, normal, t)
+            return ray_votes.sample(normal, t, rows)
+
+        flip, conflict, labels, voted, checked = _orient_rings(
             pts,
             tris,
             mask,
             frames_oriented=normals is not None,
-            votes=(lambda t: ray_votes(tris, mask, normal, t)) if dim == 3 else None,
-            always_vote=always_vote,
+            votes=votes if dim == 3 else None,
+            when=when,
+            prior=prior,
         )
         if dim == 3:
             flip ^= _outward(pts, normal, flip, labels)[labels]
-        return verts, tris, mask, normal, flip, conflict, voted, pattern
+        return verts, tris, mask, normal, flip, conflict, voted, pattern, checked
 
-    verts, tris, mask, normal, flip, conflict, voted, pattern = assemble()
+    # Only rings across a gap below the spacing can agree on a part turned inside out, and the
+    # PCA neighbourhoods there are thick (they reach both faces): on a smooth cloud no sample
+    # of votes is needed.
+    check = "check" if thick.any() else "disagree"
+    verts, tris, mask, normal, flip, conflict, voted, pattern, checked = assemble(when=check)
     if dim == 3 and normals is None:
         # Passes that use the oriented ring normals. The rebuilt rings can agree on a
         # consistent orientation that has a part inside out (two faces bridged by the rings
         # left): where the first pass needed the ray votes, the later ones take them too.
-        vote = bool(conflict.any())
+        when = "always" if conflict.any() or checked else check
         for _ in range(_FACING_ROUNDS if separate_gaps else 0):
             rebuilt = _separate_facing(pts, frames, ring, verts, tris, mask, normal, flip, rebuild)
             if rebuilt.size == 0:
                 break
             retried[rebuilt] |= REPAIR_FACING
-            again = assemble(rebuilt, normal, always_vote=vote, pattern_now=False)
-            verts, tris, mask, normal, flip, conflict, voted, pattern = again
+            again = assemble(rebuilt, normal, when, pattern_now=False, before=flip)
+            verts, tris, mask, normal, flip, conflict, voted, pattern, _ = again
         spacing = dist[:, 1:7].mean(axis=1)  # the k-d tree's distances, in leaf order
         rebuilt = _retry_uncertain(pts, frames, ring, near, spacing, normal, flip, rebuild, find)
         if rebuilt.size:
             retried[rebuilt] |= REPAIR_NEIGHBOR_FRAME
-            again = assemble(rebuilt, normal, always_vote=vote)
-            verts, tris, mask, normal, flip, conflict, voted, pattern = again
+            again = assemble(rebuilt, normal, when, before=flip)
+            verts, tris, mask, normal, flip, conflict, voted, pattern, _ = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
     *pattern, n_components = pattern()
     repairs = (

@@ -213,6 +213,27 @@ def test_touching_spheres_both_outward():
     assert volume == pytest.approx(27 * 8 * np.pi / 3, rel=0.01)
 
 
+@pytest.mark.parametrize(
+    ("radius", "gap", "seed"), [(0.3, 0.02, 0), (0.3, 0.05, 1), (0.5, 0.02, 2)]
+)
+def test_a_small_sphere_bridged_to_a_large_one_comes_out_outward(radius, gap, seed):
+    """A small sphere a third to four fifths of the large one's spacing (0.065) from it: the
+    rings across the gap agree on the small one turned inside out (no ring disagrees, so no
+    vote was cast), which took its volume off the total (-5.8% and -22.7%, unflagged). In
+    the first two the sampled votes of the first pass now call for all votes; in the third
+    the first pass had it right and the gap pass turned it over, which the signs of the
+    rings it kept now show."""
+    small = lmm.random_sphere(int(1000 * (radius / 0.3) ** 2), seed=20 + seed) * radius
+    offset = np.array([1 + gap + radius, 0, 0])
+    points = np.concatenate([lmm.random_sphere(3000, seed=10 + seed), small + offset])
+    rings = lmm.build_rings(points)
+    assert rings.closed
+    inward = _inward(points, rings, offset)
+    assert inward[:3000].sum() <= 10 and inward[3000:].sum() <= 10
+    expected = 4 * np.pi / 3 * (1 + radius**3)
+    assert float(lmm.volume(points, rings)) == pytest.approx(expected, rel=0.01)
+
+
 def test_facing_rings_weaken_a_bridge_across_a_narrow_gap():
     """Two unit spheres 0.1 apart (about two thirds of the spacing of their 3000 points each):
     the first rings bridge the gap and give a spurious low mode; rebuilding the rings that

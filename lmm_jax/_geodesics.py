@@ -21,13 +21,16 @@ is below 0.6 down the rings, from point to ring neighbour of least distance, by 
 the fits lead nowhere (the fitted distance falls by less than half the path's
 length over 8 steps: a dip of the fit at a crease), it goes down the rings by the fit's reach,
 and goes on from there. A step whose surface fit bends away by more than
-the step (a quadratic extrapolated wildly) stays in the chart's plane. Measured: pi within
+the step (a quadratic extrapolated wildly) stays in the chart's plane. A step whose nearest
+cloud point has a larger distance than the last one's, or a smaller one by more than the step
+allows (it left the surface for another face within the fits), is taken back for a way down
+the rings by a step. Measured: pi within
 0.015% on the paper's spheres and on random spheres in R^10 (worst of 3 seeds, 1004 to 16004
 points); from the tail of spot (on its symmetry plane) 0.09% against 7% when following the
 fit; over 60 random pairs on spot a median of 0.13%, a mean of 0.25% and a worst of 2.4%
 against the exact polyhedral geodesic (22% before the last two rules, 10% when a path that ran
 into a ridge went straight on along it), on cheburashka (creases, touching parts) a median of
-1.1% over 40 pairs (4.2%, and 7 never arrived, before these rules).
+0.80% over 40 pairs (4.2%, and 7 never arrived, before these rules; 1.1% before the last).
 This runs on the host (NumPy/SciPy): a path is a short sequence of small least-squares fits, not
 a kernel over the cloud, and it is not differentiated.
 """
@@ -49,6 +52,7 @@ _CREASE = 0.6  # |grad d| of the fit below this, met after the start: down the r
 _WIDTH = 4.0  # surface fit weight exp(-4 r^2 / r_k^2): measured best of 1, 2, 4, 8 on Table 2
 _MIN_STEP = 1e-3  # the smallest step, relative to the mean ring edge
 _STALL = 8  # steps over which the fitted distance must fall by half their length
+_CLIMB = 0.1  # a step whose nearest point is farther by this (in ring edges): back, and down
 
 
 def _quadratic_basis(uv: np.ndarray) -> np.ndarray:
@@ -242,13 +246,31 @@ def geodesic_path(
         max_steps = int(4 * d_start / step) + 100
     max_steps = _validate.integer("max_steps", max_steps, 1, 2**62)
     nbrs, nmask = np.asarray(rings.neighbors), np.asarray(rings.neighbor_mask)
-    path, smooth_seen, fits = [current], False, []
+    # ``last``: the nearest point of the path's last point after a step in a chart (None
+    # after a way down the rings), at ``last_off`` from it.
+    path, smooth_seen, fits, last, last_off = [current], False, [], None, 0.0
     for _ in range(max_steps):
         gap, nearest = source_tree.query(current, k=1)
         if gap <= max(step, edge):
             path.append(pts[sources[nearest]])
             return np.asarray(path)
-        _, near = tree.query(current, k=k)
+        offs, near = tree.query(current, k=k)
+        if last is not None:
+            # A step that climbed the distance map left the surface for another face within
+            # the fits (touching parts of cheburashka, 0.02 up at a spacing of 0.015, where
+            # that face's distances are 0.05 too low through rings across the gap) or crossed
+            # a crease the wrong way; one that fell by more than it moved (with the offsets of
+            # the nearest points) jumped through a thin part. Back, and down the rings by a
+            # step.
+            change = dist[near[0]] - dist[last]
+            moved = np.linalg.norm(current - path[-2]) + offs[0] + last_off
+            if not -moved - _CLIMB * edge <= change <= _CLIMB * edge:
+                down = _down_the_rings(dist, nbrs, nmask, last, step)
+                if down:
+                    path[-1:] = pts[down]
+                    current, fits, last = pts[down[-1]], [], None
+                    continue
+        last, last_off = near[0], offs[0]
         far = np.asarray(tree.query_ball_point(current, radius), dtype=np.int64)
         far = far[reachable[far]]
         if far.size < 6:
@@ -271,7 +293,7 @@ def geodesic_path(
         down = _down_the_rings(dist, nbrs, nmask, near[0], drop) if drop else []
         if down:
             path.extend(pts[down])
-            current, fits = pts[down[-1]], []
+            current, fits, last = pts[down[-1]], [], None
             continue
         # Whether the path has left the kinks it may have started on (see below).
         smooth_seen = smooth_seen or (slope > _KINK and gap > radius)

@@ -234,6 +234,25 @@ def test_path_does_not_follow_a_wild_surface_fit():
     assert off.max() < 0.048
 
 
+def test_path_near_a_touching_sphere_stays_on_its_own():
+    """Two unit spheres 0.04 apart (3000 points each, spacing 0.065): near the contact the
+    fits take in points of the other sphere. From near the contact towards sources on the
+    first sphere, two steps there climbed the distance map onto the other sphere, and the
+    paths came out 9.8% and 15.2% long (the distance map itself is within 0.9%). Such a step,
+    or one that falls by more than it moves, now goes down the rings instead."""
+    a = lmm.random_sphere(3000, seed=1)
+    points = np.concatenate([a, lmm.random_sphere(3000, seed=2) + [2.04, 0, 0]])
+    rings = lmm.build_rings(points)
+    cases = (((0, 1, 0), (1, -0.1, 0.1), 0.05), ((0, 0, -1), (1, 0.05, 0.2), 0.12))
+    for source, start, tol in cases:  # measured 3.2% and 9.0%
+        s, t = (int(np.argmax(a @ (np.array(v) / np.linalg.norm(v)))) for v in (source, start))
+        path = lmm.geodesic_path(points, rings, lmm.distance(points, rings, s), t)
+        exact = np.arccos(a[s] @ a[t])
+        assert abs(_path_length(path) / exact - 1) < tol
+        # On the first sphere throughout: within a spacing of it.
+        assert np.abs(np.linalg.norm(path, axis=1) - 1).max() < 0.065
+
+
 def test_way_down_the_rings(ico10):
     # Where the fits lead nowhere the path goes down the rings: each step to a ring neighbour
     # of less distance, to the source if asked, and no further than a local minimum.

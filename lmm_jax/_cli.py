@@ -254,6 +254,12 @@ def _load(
             raise ValueError(f"--columns and --normals both name column {shared[0]}")
     else:  # all columns, less those of the normals
         coord_cols = [c for c in range(width) if c not in normal_cols]
+        if normal_cols and len(coord_cols) < 2:
+            raise ValueError(
+                f"--normals takes {len(normal_cols)} of the file's {width} columns, which leaves "
+                f"{len(coord_cols)} for the coordinates (at least 2 needed); name them with "
+                "--columns"
+            )
     points = np.ascontiguousarray(table[:, coord_cols], dtype=_dtype(args))
     if normal_cols:
         normals = table[:, normal_cols]

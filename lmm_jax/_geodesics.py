@@ -146,6 +146,26 @@ def _down_the_rings(dist, nbrs, nmask, start: int, drop: float) -> list:
     return down
 
 
+def _check_units(pts, dist, nbrs, nmask) -> None:
+    """The distance map's change along the ring edges against their lengths: a distance in
+    the points' units changes by about two thirds of an edge's length (the mean of ``|cos|``
+    over directions in the plane), a map in other units by far more or less."""
+    rows = np.broadcast_to(np.arange(len(pts))[:, None], nbrs.shape)
+    i, j = rows[nmask], nbrs[nmask]
+    ok = np.isfinite(dist[i]) & np.isfinite(dist[j])
+    if np.count_nonzero(ok) < 10:
+        return
+    rate = np.median(
+        np.abs(dist[i[ok]] - dist[j[ok]]) / np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1)
+    )
+    if not 0.2 <= rate <= 2.0:
+        raise ValueError(
+            f"distance changes by {rate:.3g} times the length of a ring edge at the median "
+            "(a distance in the points' units: about 0.6); give the distance in the units of "
+            "points, e.g. from lmm_jax.distance(points, rings, source)"
+        )
+
+
 def geodesic_path(
     points,
     rings: Rings,
@@ -153,7 +173,7 @@ def geodesic_path(
     start,
     *,
     step: float | None = None,
-    k: int = 12,
+    k: int | None = None,
     radius: float | None = None,
     max_steps: int | None = None,
 ) -> np.ndarray:
@@ -163,10 +183,13 @@ def geodesic_path(
         points: ``(N, n)`` coordinates the distance map was computed on.
         rings: their rings (for the shape check and the default step).
         distance: ``(N,)`` distance map, e.g. from :func:`distance`; its zeros are the sources.
+            In the points' units (a distance of gradient 1): the path's rules compare its
+            gradient with 1, so one of other units is refused.
         start: a point index, or an ``(n,)`` point on (or near) the sampled surface.
         step: step length along the surface; default half the mean ring edge length ``h``,
             at least ``h / 1000``.
-        k: neighbours in the MLS fit of the surface (at least 6 for a quadratic).
+        k: neighbours in the MLS fit of the surface (at least 6 for a quadratic); default
+            ``min(12, N)``.
         radius: support of the MLS fit of the distance (a Wendland weight); default ``3 h``.
         max_steps: a bound on the number of steps (a positive integer); default four times the
             start's distance in steps, plus 100.
@@ -175,14 +198,16 @@ def geodesic_path(
         float64 ``(m, n)`` polyline from ``start`` to the nearest source, its inner points on the
         local MLS surfaces; its last segment, to the source, is at most ``max(step, h)``. Its
         length ``np.linalg.norm(np.diff(path, axis=0), axis=1).sum()`` approximates the
-        geodesic distance. Not differentiable (a host computation).
+        geodesic distance. Not differentiable (a host computation). Scaling the points and
+        the distance by ``c`` scales the path by ``c`` (the fits are made in units of the ring
+        spacing).
 
     Raises:
         ValueError: bad arguments, or ``start`` has infinite distance (not connected to a
             source).
         RuntimeError: the source was not reached within ``max_steps``.
     """
-    pts = _validate.host_points(points)
+    pts = _validate.host_points(points, "geodesic_path")
     _validate.check_shape(pts, rings)
     _validate.check_match(pts, rings)
     dist = np.asarray(distance)
@@ -195,14 +220,18 @@ def geodesic_path(
     sources = np.flatnonzero(dist == 0)
     if sources.size == 0:
         raise ValueError("distance has no zeros, so no source to trace back to")
-    k = _validate.integer("k", k, 6, rings.n_points)
+    if rings.n_points < 6:
+        raise ValueError(
+            f"geodesic_path fits quadratics to at least 6 points; this cloud has {rings.n_points}"
+        )
+    k = _validate.integer("k", min(12, rings.n_points) if k is None else k, 6, rings.n_points)
     index = np.ndim(start) == 0 and np.asarray(start).dtype.kind in "iu"  # 0-d arrays too
     if index or (isinstance(start, numbers.Integral) and not isinstance(start, bool)):
         start_index = _validate.integer("start", int(start), 0, rings.n_points - 1)
         current = pts[start_index]
     else:
         current = np.asarray(start)
-        if current.dtype.kind not in "fiu":
+        if current.dtype.kind not in "fiu" or current.ndim == 0:
             raise TypeError(
                 f"start must be a point index or a point of shape ({rings.dim},), got {start!r}"
             )
@@ -211,8 +240,6 @@ def geodesic_path(
             raise ValueError(
                 f"start must be a point index or a finite point of shape ({rings.dim},)"
             )
-    tree = cKDTree(pts)
-    reachable = np.isfinite(dist)
     tri = np.asarray(rings.triangles)
     mask = np.asarray(rings.triangle_mask)
     edge = float(np.linalg.norm(pts[tri[..., 1]] - pts[tri[..., 0]], axis=-1)[mask].mean())
@@ -230,12 +257,22 @@ def geodesic_path(
             "accurate (the fits' errors stay); give step >= "
             f"{_MIN_STEP * edge:.3g}, or None for the default"
         )
-    source_tree = cKDTree(pts[sources])
+    nbrs, nmask = np.asarray(rings.neighbors), np.asarray(rings.neighbor_mask)
+    _check_units(pts, dist, nbrs, nmask)
+    # From here on in units of the ring spacing, a power of two near it (exact): in the
+    # caller's units the fits' quadratic terms left lstsq's range, and a sphere's path came
+    # out 46% long at a scale of 1e8 (0.3% short at 1e-8).
+    unit = 2.0 ** int(np.frexp(edge)[1])
+    pts, dist, current = pts / unit, dist / unit, current / unit
+    step, radius, edge = step / unit, radius / unit, edge / unit
+    tree, source_tree = cKDTree(pts), cKDTree(pts[sources])
+    reachable = np.isfinite(dist)
     off, nearest_point = tree.query(current, k=1)
-    if off > radius:
+    if off > edge:  # the first fits would be of points far away (and of few: "raise radius")
         raise ValueError(
-            f"start is {off:.3g} from the nearest point of the cloud, beyond the fit's radius "
-            f"{radius:.3g}: give a point on (or near) the sampled surface, or a point index"
+            f"start is {off * unit:.3g} from the nearest point of the cloud, more than the "
+            f"mean ring edge {edge * unit:.3g}: give a point on (or near) the sampled surface, "
+            "or a point index"
         )
     d_start = dist[nearest_point]
     if not np.isfinite(d_start):
@@ -245,7 +282,6 @@ def geodesic_path(
     if max_steps is None:
         max_steps = int(4 * d_start / step) + 100
     max_steps = _validate.integer("max_steps", max_steps, 1, 2**62)
-    nbrs, nmask = np.asarray(rings.neighbors), np.asarray(rings.neighbor_mask)
     # ``last``: the nearest point of the path's last point after a step in a chart (None
     # after a way down the rings), at ``last_off`` from it.
     path, smooth_seen, fits, last, last_off = [current], False, [], None, 0.0
@@ -253,7 +289,7 @@ def geodesic_path(
         gap, nearest = source_tree.query(current, k=1)
         if gap <= max(step, edge):
             path.append(pts[sources[nearest]])
-            return np.asarray(path)
+            return np.asarray(path) * unit
         offs, near = tree.query(current, k=k)
         if last is not None:
             # A step that climbed the distance map left the surface for another face within
@@ -275,7 +311,7 @@ def geodesic_path(
         far = far[reachable[far]]
         if far.size < 6:
             raise ValueError(
-                f"fewer than 6 reachable points within radius={radius:.3g} of the path; "
+                f"fewer than 6 reachable points within radius={radius * unit:.3g} of the path; "
                 "raise radius"
             )
         chart = _Chart(current, pts[near], pts[far], dist[far], radius)

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _validate
-from ._geometry import _parts
+from ._geometry import _parts, power_of_two
 from ._matrices import mass_matrix
 from ._rings import Rings, unfolded
 
@@ -37,13 +37,17 @@ def integrate(
     Returns:
         A scalar, or ``(m,)`` per channel (for ``f`` and ``g`` both ``(N, m)``: per channel
         ``sum_i f_i (M g)_i``). Differentiable in ``points``, ``f`` and ``g``.
+
+    Raises:
+        ValueError: an eager result overflowed (inf or NaN from finite values, e.g. ``f g``
+            beyond the dtype's range): rescale ``f`` or ``g``. Under ``jit`` it is returned.
     """
     points = _validate.kernel_points(points, rings)
     f = _validate.point_field("f", f, rings.n_points, points.dtype)
     m = mass_matrix(points, rings, lumped=_validate.flag("lumped", lumped))
     if g is None:
         w = m @ jnp.ones(rings.n_points, points.dtype)
-        return jnp.tensordot(w, f, axes=(0, 0))
+        return _validate.finite_result("integrate", jnp.tensordot(w, f, axes=(0, 0)))
     g = _validate.point_field("g", g, rings.n_points, points.dtype)
     mg = m @ g
     if f.ndim == mg.ndim and f.shape != mg.shape:
@@ -52,8 +56,8 @@ def integrate(
             f"{g.shape}; or give one of them the shape (N,)"
         )
     if f.ndim == mg.ndim:
-        return jnp.sum(f * mg, axis=0)
-    return jnp.tensordot(f, mg, axes=(0, 0))
+        return _validate.finite_result("integrate", jnp.sum(f * mg, axis=0))
+    return _validate.finite_result("integrate", jnp.tensordot(f, mg, axes=(0, 0)))
 
 
 def area(points: jax.Array, rings: Rings) -> jax.Array:
@@ -94,9 +98,10 @@ def pca_normals(points: jax.Array, rings: Rings) -> jax.Array:
     Raises:
         ValueError: the cloud is not in R^3.
     """
+    points = _validate.kernel_points(points, rings)
     if rings.dim != 3:
         raise ValueError(f"pca_normals needs a surface in R^3, but points live in R^{rings.dim}")
-    return _pca_normals(_validate.kernel_points(points, rings), rings)
+    return _pca_normals(points, rings)
 
 
 @jax.custom_jvp
@@ -166,9 +171,18 @@ def volume(
 
     Raises:
         ValueError: the cloud is not in R^3, or some rings are open (not a closed surface), or
-            an unknown method.
+            an unknown method; in float32, coordinates beyond ``1e-12 .. 1e12`` (a volume
+            grows as the cube of the size: it came out inf, NaN or 0 there).
     """
     points = _validate.kernel_points(points, rings)
+    big = _validate._magnitude(points)
+    if points.dtype == jnp.float32 and big is not None and not (big == 0 or 1e-12 <= big <= 1e12):
+        raise ValueError(
+            f"points has coordinates of magnitude up to {big:.3g}, outside float32 volume's "
+            "range (about 1e-12 .. 1e12: the volume grows as the cube of the size); rescale "
+            f"the cloud, e.g. points / {big:.3g}, and the volume back by the cube, or use "
+            "float64"
+        )
     if method not in ("tetra", "pca"):
         raise ValueError(f"method must be 'tetra' or 'pca', got {method!r}")
     allow_open = _validate.flag("allow_open", allow_open)
@@ -187,9 +201,13 @@ def volume(
 def _volume(points: jax.Array, rings: Rings, method: str) -> jax.Array:
     rings = unfolded(rings)
     x = points - jnp.mean(points, axis=0)
+    # In float32, in units of a power of two near the size (exact): the tetrahedra of a cloud
+    # of size 1e-12 are 1e-40, below float32's normal range, and the volume came out 2.7% low.
+    scale = power_of_two(jnp.max(jnp.abs(x))) if x.dtype == jnp.float32 else 1.0
+    x = x / scale
     if method == "pca":
         m = mass_matrix(points, rings)
-        return jnp.sum(x * (m @ _pca_normals(points, rings))) / 3.0
+        return jnp.sum(x * (m @ _pca_normals(points, rings))) / 3.0 * scale
     # Coordinate by coordinate, like the kernels of _geometry; the triangle (i, j, k) spans
     # the tetrahedron x_i . (x_j x x_k) / 6 with the centroid, weighted 1/3. (Written as
     # x_i . (e1 x e2) from the shared edges it is 6x faster, but rounds differently, and
@@ -198,7 +216,7 @@ def _volume(points: jax.Array, rings: Rings, method: str) -> jax.Array:
     j, k = rings.triangles[..., 1], rings.triangles[..., 2]
     cross = _cross([c[j] for c in cols], [c[k] for c in cols])
     det = sum(c[:, None] * w for c, w in zip(cols, cross, strict=True))
-    return jnp.sum(jnp.where(_parts(points, rings).valid, det, 0.0)) / 18.0
+    return jnp.sum(jnp.where(_parts(points, rings).valid, det, 0.0)) / 18.0 * scale**3
 
 
 def _cross(a, b):

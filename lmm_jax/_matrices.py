@@ -42,6 +42,14 @@ class RingMatrix:
 
     @property
     def shape(self) -> tuple[int, int]:
+        """``(N, N)``. A batch of matrices (from ``jax.vmap``) has none: its methods are
+        those of one matrix, so use them inside the vmapped function."""
+        if self.diagonal.ndim != 1:
+            raise ValueError(
+                f"this RingMatrix holds a batch of {self.diagonal.shape[:-1]} matrices (from "
+                "jax.vmap): use its methods inside the vmapped function, or index one first, "
+                "e.g. jax.tree_util.tree_map(lambda a: a[0], matrix)"
+            )
         n = self.diagonal.shape[-1]
         return (n, n)
 
@@ -63,11 +71,17 @@ class RingMatrix:
 
     def sum(self) -> jax.Array:
         """Sum of all entries (``1^T A 1``)."""
+        self.shape  # noqa: B018 - refuses a batch, whose entries it would all add up
         total = jnp.sum(self.diagonal)
         return total if self.offdiag is None else total + jnp.sum(self.offdiag)
 
     def _coo(self):
         n = self.shape[0]
+        if isinstance(self.diagonal, jax.core.Tracer):
+            raise TypeError(
+                "to_scipy runs on the host and cannot be traced: call it outside jax.jit, "
+                "or use to_bcoo() inside"
+            )
         diag = np.asarray(self.diagonal)
         rows, cols, vals = [np.arange(n)], [np.arange(n)], [diag]
         if self.offdiag is not None:
@@ -84,6 +98,13 @@ class RingMatrix:
 
         Not traceable: call it outside ``jit`` on concrete values.
         """
+        if not isinstance(format, str):
+            raise TypeError(f"format must be a SciPy sparse format name, got {format!r}")
+        if format not in ("csr", "csc", "coo", "bsr", "dia", "dok", "lil"):
+            raise ValueError(
+                "format must be a SciPy sparse format name ('csr', 'csc', 'coo', 'bsr', 'dia', "
+                f"'dok' or 'lil'), got {format!r}"
+            )
         r, c, v = self._coo()
         return sp.coo_array((v, (r, c)), shape=self.shape).asformat(format)
 

@@ -258,6 +258,11 @@ class Rings:
         least the largest expected) lets the kernels compile once. Padding is exact: padded
         slots follow the usual convention (the row's own index, masked off). Host only.
         """
+        if isinstance(self.triangles, jax.core.Tracer):
+            raise TypeError(
+                "Rings.pad runs on the host and cannot be traced: pad the rings before they "
+                "enter jax.jit (or close over them)"
+            )
         n, t_old, _ = self.triangles.shape
         j_old = self.neighbors.shape[1]
         # No ring has more than N - 1 neighbours or triangles: a wider padding is a mistake
@@ -2172,17 +2177,23 @@ def build_rings(
             else _validate.integer("k_max", k_max, 3, n_pts - 1)
         )
         k0 = min(_K_START, k_max)
+    elif k_max is not None:  # it would be ignored
+        raise ValueError(
+            f"k_max caps the adaptive K of k=None; with k={k!r} every point uses exactly k "
+            "neighbours: leave k_max=None, or give k=None to adapt up to k_max"
+        )
     else:
         k0 = k_max = _validate.integer("k", k, 3, n_pts - 1)
     kp = min(_K_START, n_pts // 2) if k is None else k0
     kp = _validate.integer("k_pca", kp if k_pca is None else k_pca, 2, n_pts - 1)
 
-    # The construction compares squared distances, which leave float64's range beyond about
-    # 1e+-150 (at 1e200 the k-d tree's distances overflowed; at 1e-200 distinct points were
-    # "all identical"). Such a cloud is scaled by a power of two: exactly, and the rings do
-    # not depend on scale.
+    # The construction takes products of up to eight lengths or inverse lengths (the ring
+    # kernel's tie tests on the inverted images), which leave float64's range long before the
+    # coordinates do: at 1e60 the rings gave 30% more area, at 1e-60 rings opened, at 1e200
+    # the k-d tree's distances overflowed. So a cloud beyond 2**+-16 is scaled to unit size by
+    # a power of two: exactly, and the rings do not depend on scale (they are the same bits).
     big = np.abs(pts).max()
-    if 0 < big <= 1e-100 or big >= 1e100:
+    if not 2.0**-16 <= big <= 2.0**16:
         pts = np.ldexp(pts, -int(np.frexp(big)[1]))
     centred = pts - pts.mean(axis=0)
     spread = np.linalg.eigvalsh(centred.T @ centred)[::-1]
@@ -2212,8 +2223,9 @@ def build_rings(
         dup_rows[order[dup]] = True
         raise ValueError(
             f"points has duplicate (coincident) points: {np.count_nonzero(dup)} points have a "
-            f"twin at distance 0 (first: {_validate._first_bad(dup_rows)}); remove them first, "
-            "e.g. points = np.unique(points, axis=0)"
+            f"twin within {1e-12 * scale:.3g}, 1e-12 of the cloud's size (first: "
+            f"{_validate._first_bad(dup_rows)}); remove them first, e.g. points = "
+            "np.unique(points, axis=0) for exact duplicates"
         )
     if normals is None:
         frames, collinear, thick = _pca_frames(pts, idx[:, : kp + 1])

@@ -7,6 +7,7 @@ or value) with a message that names the argument and says how to fix it.
 from __future__ import annotations
 
 import numbers
+import operator
 
 import jax
 import jax.numpy as jnp
@@ -33,12 +34,18 @@ def check_dtype(name: str, dtype: np.dtype, *, allow_int: bool) -> None:
         )
 
 
-def host_points(points) -> np.ndarray:
-    """Validate a point cloud given to the host construction; returns float64 ``(N, n)``."""
+def host_points(points, caller: str = "build_rings") -> np.ndarray:
+    """Validate a point cloud given to the host function ``caller``; returns float64
+    ``(N, n)``."""
     if isinstance(points, jax.core.Tracer):
+        then = (
+            "pass the resulting Rings into the traced function"
+            if caller == "build_rings"
+            else "on concrete points (it is not differentiable)"
+        )
         raise TypeError(
-            "build_rings runs on the host and cannot be traced: call it outside jax.jit / "
-            "jax.grad and pass the resulting Rings into the traced function"
+            f"{caller} runs on the host and cannot be traced: call it outside jax.jit / "
+            f"jax.grad and {then}"
         )
     try:
         arr = np.asarray(points)
@@ -77,6 +84,12 @@ def host_normals(normals, shape: tuple[int, int]) -> np.ndarray:
     if arr.shape != shape:
         raise ValueError(f"normals must have the points' shape {shape}, got {arr.shape}")
     arr = arr.astype(np.float64, copy=False)
+    # Their length is ignored, so they are scaled by a power of two first: the lengths of
+    # normals of 1e-300 or 1e300 underflowed or overflowed, and they were called zero or
+    # infinite.
+    big = np.max(np.abs(arr), initial=0.0, where=np.isfinite(arr))
+    if big > 0:
+        arr = np.ldexp(arr, -int(np.frexp(big)[1]))
     length = np.linalg.norm(arr, axis=1)
     bad = ~np.isfinite(length) | (
         length <= 1e-12 * np.max(length, initial=0.0, where=np.isfinite(length))
@@ -112,12 +125,18 @@ def real(name: str, value):
 
 
 def integer(name: str, value, low: int, high: int) -> int:
-    """An integer argument in ``[low, high]``."""
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer, got {value!r} ({type(value).__name__})")
-    value = int(value)
+    """An integer argument in ``[low, high]``: a Python or NumPy integer, or a 0-d integer
+    array (NumPy's or a concrete JAX array's)."""
+    try:
+        if isinstance(value, bool) or np.dtype(getattr(value, "dtype", "i1")).kind == "b":
+            raise TypeError
+        value = operator.index(value)  # integers and 0-d integer arrays, not 2.0 or "2"
+    except Exception:  # noqa: BLE001 - a traced value raises JAX's own error here
+        raise TypeError(
+            f"{name} must be an integer, got {value!r} ({type(value).__name__})"
+        ) from None
     if not low <= value <= high:
-        raise ValueError(f"{name} must be in [{low}, {high}] for this cloud, got {value}")
+        raise ValueError(f"{name} must be in [{low}, {high}], got {value}")
     return value
 
 
@@ -222,6 +241,18 @@ def check_match(points, rings) -> None:
             "reordered, or are they another cloud of the same shape? Rebuild the rings with "
             "lmm_jax.build_rings(points)"
         )
+
+
+def finite_result(name: str, value):
+    """``value``, or a ValueError where a concrete one holds inf or NaN: from finite inputs
+    that is an overflow, which a result under ``jit`` (not inspected) passes on."""
+    big = _magnitude(value)
+    if big is not None and not np.isfinite(big):
+        raise ValueError(
+            f"{name} overflowed to inf or NaN from finite values: rescale its fields (e.g. by "
+            "their largest magnitude) and the result back"
+        )
+    return value
 
 
 def _magnitude(a) -> float | None:

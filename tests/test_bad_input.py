@@ -36,12 +36,16 @@ def test_extreme_scales(cloud):
     IndexError from the k-d tree, at 1e-200 it called distinct points "all identical", and at
     1e+-150 the rings covered the sphere several times. It now builds the unit cloud's rings
     at any scale; the float64 kernels, which do not rescale, refuse what they cannot hold
-    (their areas came out inf or exactly 0) and say how to rescale."""
+    (their areas came out inf or exactly 0) and say how to rescale. Its products of up to
+    eight lengths went wrong long before that: at 1e40-1e99 the rings gave 30% more area, at
+    1e-50-1e-99 rings opened, with NumPy's overflow warnings the only sign."""
     rings = lmm.build_rings(cloud)
-    for scale in (1e200, 1e150, 1e-150, 1e-200, 2.0**-1000):
+    for scale in (1e200, 1e150, 1e99, 1e60, 1e40, 1e-40, 1e-60, 1e-90, 1e-150, 1e-200, 2.0**-1000):
         scaled = lmm.build_rings(cloud * scale)
-        for field in ("triangles", "neighbors", "twin", "opposite"):
+        for field in ("triangles", "neighbors", "twin", "opposite", "repairs", "boundary"):
             assert np.array_equal(getattr(scaled, field), getattr(rings, field)), (scale, field)
+        if 1e-70 < scale < 1e76:
+            continue
         with pytest.raises(ValueError, match="magnitude up to .* rescale the cloud"):
             lmm.area(cloud * scale, scaled)
     for scale in (1e-60, 1e70):  # inside the range: the unit cloud's area, scaled
@@ -115,12 +119,92 @@ def test_k_max_and_k_pca_checked(cloud):
         lmm.build_rings(cloud, k_max=1000)
     with pytest.raises(ValueError, match="k_pca"):
         lmm.build_rings(cloud, k_pca=1)
+    for k_max in (-5, "x", 20):  # ignored beside a fixed k, and not even checked
+        with pytest.raises(ValueError, match="k_max caps the adaptive K"):
+            lmm.build_rings(cloud, k=12, k_max=k_max)
+
+
+def test_integer_options_accept_0d_integer_arrays(cloud):
+    # A concrete 0-d JAX or NumPy integer is an integer (np.int64 was accepted, Array(12)
+    # refused); floats and booleans in any form are not.
+    expected = np.asarray(lmm.build_rings(cloud, k=12).triangles)
+    for k in (np.int64(12), np.array(12), jnp.asarray(12)):
+        assert np.array_equal(np.asarray(lmm.build_rings(cloud, k=k).triangles), expected)
+    for k in (12.0, jnp.asarray(12.0), np.array([12]), True, jnp.asarray(True)):
+        with pytest.raises(TypeError, match="k must be an integer"):
+            lmm.build_rings(cloud, k=k)
+
+
+def test_normals_of_any_length(cloud):
+    # Their length is ignored; at 1e-300 and 1e300 it underflowed or overflowed, and every
+    # normal was called "zero, NaN or infinite".
+    expected = np.asarray(lmm.build_rings(cloud, normals=cloud).triangles)
+    for scale in (1e-300, 1e300):
+        rings = lmm.build_rings(cloud, normals=cloud * scale)
+        assert np.array_equal(np.asarray(rings.triangles), expected)
 
 
 def test_duplicate_points_rejected(cloud):
     points = np.concatenate([cloud, cloud[[5, 40]]])
     with pytest.raises(ValueError, match="duplicate.*np.unique"):
         lmm.build_rings(points)
+
+
+def test_float32_volume_at_extreme_sizes(cloud):
+    """A volume grows as the cube of the size: in float32 it came out 2.7% low at 1e-12 (its
+    tetrahedra below float32's normal range), inf at 1e13 and NaN from 1e14, inside the
+    kernels' range. It is now computed in units of the size, and refused beyond 1e+-12."""
+    rings = lmm.build_rings(cloud)
+    for method in ("tetra", "pca"):
+        exact = float(lmm.volume(cloud, rings, method=method))
+        for c in (2e-12, 5e11):
+            value = float(lmm.volume((cloud * c).astype(np.float32), rings, method=method))
+            assert value / c**3 == pytest.approx(exact, rel=1e-5)
+        for c in (1e-13, 1e13, 1e14):
+            with pytest.raises(ValueError, match="outside float32 volume's range"):
+                lmm.volume((cloud * c).astype(np.float32), rings, method=method)
+
+
+def test_batched_matrix_and_host_only_methods(cloud):
+    """A vmapped RingMatrix reported the shape of one and summed the whole batch; its other
+    methods failed with unrelated IndexError / ValueError / TypeError. Host-only methods under
+    jit gave JAX's TracerArrayConversionError, and to_scipy(3) a str + int TypeError."""
+    rings = lmm.build_rings(cloud)
+    batch = jax.vmap(lambda p: lmm.mass_matrix(p, rings))(np.stack([cloud, 1.1 * cloud]))
+    for method in (
+        lambda m: m.shape,
+        lambda m: m.sum(),
+        lambda m: m.todense(),
+        lambda m: m.to_scipy(),
+        lambda m: m.to_bcoo(),
+        lambda m: m @ cloud[:, 0],
+    ):
+        with pytest.raises(ValueError, match="holds a batch of \\(2,\\) matrices"):
+            method(batch)
+    sums = jax.vmap(lambda p: lmm.mass_matrix(p, rings).sum())(np.stack([cloud, 2 * cloud]))
+    np.testing.assert_allclose(sums[1], 4 * sums[0], rtol=1e-12)  # inside vmap: per matrix
+    mass = lmm.mass_matrix(cloud, rings)
+    with pytest.raises(TypeError, match="format must be a SciPy sparse format name"):
+        mass.to_scipy(3)
+    with pytest.raises(ValueError, match="format must be a SciPy sparse format name"):
+        mass.to_scipy("bogus")
+    with pytest.raises(TypeError, match="to_scipy runs on the host"):
+        jax.jit(lambda p: lmm.mass_matrix(p, rings).to_scipy())(cloud)
+    with pytest.raises(TypeError, match="Rings.pad runs on the host"):
+        jax.jit(lambda r: r.pad(20, 30))(rings)
+    for not_rings in (None, {}):  # AttributeError: 'NoneType' object has no attribute 'dim'
+        with pytest.raises(TypeError, match="rings must be the Rings"):
+            lmm.pca_normals(cloud, not_rings)
+
+
+def test_integrate_overflow_is_an_error(cloud):
+    # f g of 1e400 gave NaN (no input was non-finite).
+    rings = lmm.build_rings(cloud)
+    f = cloud[:, 2] * 1e200
+    with pytest.raises(ValueError, match="integrate overflowed"):
+        lmm.integrate(cloud, rings, f, f)
+    with pytest.raises(ValueError, match="integrate overflowed"):
+        lmm.integrate(cloud.astype(np.float32), rings, (f * 1e-180).astype(np.float32), f * 1e-180)
 
 
 @pytest.mark.parametrize(

@@ -304,6 +304,10 @@ def test_info_with_normals_from_the_file(sphere, tmp_path, capsys):
             capsys, "info", tmp_path / "oriented.xyz", "--columns", "0,1,2", "--normals", normals
         )
         assert code == 2 and message in err, err
+    # Normals in every column but one leave no coordinates ("n = 0" had said the points live in
+    # R^0).
+    code, out, err = run(capsys, "info", tmp_path / "oriented.xyz", "--normals", "1,2,3,4,5")
+    assert code == 2 and "leaves 1 for the coordinates" in err, err
 
 
 def test_spectrum_prints_writes_and_plots(npy, sphere, tmp_path, capsys):

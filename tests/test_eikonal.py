@@ -270,6 +270,19 @@ def test_way_down_the_rings(ico10):
     assert _down_the_rings(flat, nbrs, nmask, start, np.inf) == down[:4]
 
 
+def test_path_scales_with_the_cloud(ico10):
+    # The fits were made in the caller's units, where their quadratic terms left lstsq's
+    # range: the pole-to-pole path was 46% long at a scale of 1e8 and 0.3% short at 1e-8
+    # (0.015% at 1).
+    points, rings = ico10
+    north, south = int(np.argmax(points[:, 2])), int(np.argmin(points[:, 2]))
+    d = lmm.distance(points, rings, north)
+    expected = lmm.geodesic_path(points, rings, d, south)
+    for c in (1e-8, 2.0**30, 1e8, 1e-60):
+        path = lmm.geodesic_path(points * c, rings, d * c, south)
+        np.testing.assert_allclose(path / c, expected, rtol=1e-12, atol=1e-12)
+
+
 def test_path_from_a_point_off_the_cloud(ico10):
     points, rings = ico10
     d = lmm.distance(points, rings, int(np.argmax(points[:, 2])))
@@ -427,6 +440,17 @@ def test_bad_path_input(ellipsoid, two_spheres):
         lmm.geodesic_path(points, rings, d, np.array([1.0, 0.0]))
     with pytest.raises(ValueError, match="start is .* from the nearest point of the cloud"):
         lmm.geodesic_path(points, rings, d, np.array([10.0, 10.0, 10.0]))
+    with pytest.raises(ValueError, match="more than the mean ring edge"):  # "raise radius"
+        lmm.geodesic_path(points, rings, d, 1.5 * points[5])
+    with pytest.raises(TypeError, match="start must be a point index"):
+        lmm.geodesic_path(points, rings, d, 1.0)
+    # A distance in other units: a 300-digit max_steps was refused, and d * 100 as integers
+    # gave another path.
+    for other in (d * 1e200, (np.asarray(d) * 100).astype(int), d * 1e-3):
+        with pytest.raises(ValueError, match="distance changes by .* in the units of points"):
+            lmm.geodesic_path(points, rings, other, 5)
+    with pytest.raises(TypeError, match="geodesic_path runs on the host"):
+        jax.jit(lambda p: lmm.geodesic_path(p, rings, d, 5))(points)
     with pytest.raises(ValueError, match="step"):
         lmm.geodesic_path(points, rings, d, 5, step=-1.0)
     with pytest.raises(ValueError, match=r"step=1e-09 is below 0.001 of the mean ring edge"):
@@ -448,6 +472,15 @@ def test_bad_path_input(ellipsoid, two_spheres):
     for start in (400, far[400]):  # a point start gave OverflowError: int(4 * inf / step)
         with pytest.raises(ValueError, match="not connected"):
             lmm.geodesic_path(far, far_rings, far_d, start)
+    # On a cloud of fewer than 12 points the default fits take them all (it said "k must be
+    # in [6, 8]", though k was not given); below 6 there is no quadratic fit.
+    small = lmm.random_sphere(8, seed=0)
+    small_rings = lmm.build_rings(small)
+    assert len(lmm.geodesic_path(small, small_rings, lmm.distance(small, small_rings, 0), 5)) > 1
+    tiny = lmm.random_sphere(5, seed=0)
+    tiny_rings = lmm.build_rings(tiny)
+    with pytest.raises(ValueError, match="at least 6 points; this cloud has 5"):
+        lmm.geodesic_path(tiny, tiny_rings, lmm.distance(tiny, tiny_rings, 0), 3)
     # 0-d integer arrays are indices (as sources of distance take them).
     by_int = lmm.geodesic_path(points, rings, d, 5)
     for start in (np.array(5), jnp.asarray(5)):

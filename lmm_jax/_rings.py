@@ -671,16 +671,14 @@ def _orient_rings(
         # combinatorial test, with no noise.
         if prior is None:
             rows = np.arange(0, n_pts, -(-n_pts // _VOTE_SAMPLE))
-            said, noise = votes(t, rows) * sign[rows], _VOTE_NOISE
+            said = votes(t, rows) * sign[rows]
         else:
             rows = np.flatnonzero(prior)
-            said, noise = prior[rows] * sign[rows], 0.0
+            said = prior[rows] * sign[rows]
         agree_n = np.bincount(labels[rows], said > 0, n_comp)
         disagree_n = np.bincount(labels[rows], said < 0, n_comp)
-        minority = np.minimum(agree_n, disagree_n)
-        checked = bool(
-            (minority >= np.maximum(1 + (noise > 0), noise * (agree_n + disagree_n))).any()
-        )
+        noise = np.maximum(2, _VOTE_NOISE * (agree_n + disagree_n)) if prior is None else 1
+        checked = bool((np.minimum(agree_n, disagree_n) >= noise).any())
     if votes is not None and (bad.any() or checked or when == "always"):
         vote = votes(t)
 

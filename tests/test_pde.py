@@ -1,5 +1,7 @@
 """Poisson and heat flow against spherical harmonics; implicit gradients against differences."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,6 +80,28 @@ def test_scale_covariance(ellipsoid, dtype, scale):
         np.testing.assert_allclose(scaled, unit, atol=rtol * np.abs(unit).max(), err_msg=name)
 
 
+@pytest.mark.parametrize(
+    "dtype, scale",
+    [(np.float64, 1e160), (np.float64, 1e-160), (np.float32, 1e20), (np.float32, 1e-20)],
+)
+def test_field_scale(ellipsoid, dtype, scale):
+    """Both solutions are linear in the data. CG's squared residual norm overflowed or
+    underflowed beyond fields of about 1e155 / 1e-155 in float64, 1e19 / 1e-19 in float32:
+    it stopped at once and returned its start (Poisson all zeros, heat 33-38% off)."""
+    points, rings = ellipsoid
+    p = points.astype(dtype)
+    f = np.cos(2 * points[:, 0]) + points[:, 2]
+    tol = 1e-11 if dtype == np.float64 else 1e-5  # f * scale is rounded: CG's path moves
+    for name, solve in {
+        "poisson": lambda g: lmm.poisson(p, rings, g),
+        "heat": lambda g: lmm.heat(p, rings, g, 0.05, steps=2),
+    }.items():
+        unit = np.asarray(solve(f.astype(dtype)), np.float64)
+        scaled = np.asarray(solve((f * scale).astype(dtype)), np.float64) / scale
+        atol = tol * np.abs(unit).max()
+        np.testing.assert_allclose(scaled, unit, rtol=0, atol=atol, err_msg=name)
+
+
 def test_collapsed_rings(ellipsoid):
     """A ring collapsed onto its centre leaves zero rows in S and M: the values were finite
     but every gradient entry NaN (the adjoint solve of a singular system)."""
@@ -129,6 +153,17 @@ def test_nan_data_give_nan_not_a_finite_answer(ellipsoid):
     assert np.isnan(np.asarray(poisson_f(f))).all()
 
 
+def test_traced_time_not_positive_gives_nan(ellipsoid):
+    # Eager calls refuse t <= 0; under jit t = -0.1 anti-diffused (finite values beyond u0's
+    # range: max |u| 1.26 for max |u0| 1 on a 300-point sphere) and t = 0 gave u0 back.
+    points, rings = ellipsoid
+    z = points[:, 2]
+    heat = jax.jit(lambda t: lmm.heat(points, rings, z, t))
+    assert np.isfinite(np.asarray(heat(0.1))).all()
+    for t in (-0.1, 0.0, -np.inf, np.inf, np.nan):
+        assert np.isnan(np.asarray(heat(t))).all(), t
+
+
 @pytest.mark.parametrize("which", ["poisson_points", "poisson_f", "heat_points", "heat_t"])
 def test_gradients(ellipsoid, rng, which):
     points, rings = ellipsoid
@@ -147,6 +182,38 @@ def test_gradients(ellipsoid, rng, which):
     h = 1e-4
     fd = (float(fun(x + h * direction)) - float(fun(x - h * direction))) / (2 * h)
     assert float(jnp.sum(grad * direction)) == pytest.approx(fd, rel=1e-5)
+
+
+def test_heat_gradient_at_any_field_scale(ellipsoid):
+    """Heat is linear in u0, so its gradient in u0 is the same at any u0. The adjoint solve
+    started where the forward one did (at u0's scale, not the cotangent's): in float32 the
+    gradient came out 1.2% off for fields of 1e3, and off by 29 times its size at 1e6."""
+    points, rings = ellipsoid
+    p = points.astype(np.float32)
+    f = (np.cos(2 * points[:, 0]) + points[:, 2]).astype(np.float32)
+    grad = jax.jit(jax.grad(lambda u: lmm.heat(p, rings, u, 0.1, steps=2)[7]))
+    unit = np.asarray(grad(f))
+    for scale in (1e-3, 1e3, 1e6):
+        np.testing.assert_allclose(grad(f * scale), unit, rtol=0, atol=1e-6 * np.abs(unit).max())
+
+
+def test_unconverged_solve_warns(ellipsoid):
+    # maxiter=1 returned results 94% (Poisson) and 30% (heat) off on a 300-point sphere,
+    # without a word.
+    points, rings = ellipsoid
+    f = np.cos(2 * points[:, 0]) + points[:, 2]
+    stopped = r"conjugate gradients stopped at maxiter=1 before reaching tol=1e-10"
+    with pytest.warns(RuntimeWarning, match=rf"poisson: {stopped} \(relative residual \d"):
+        lmm.poisson(points, rings, f, maxiter=1)
+    with pytest.warns(RuntimeWarning, match=rf"heat: {stopped} in 3 of 3 solves"):
+        lmm.heat(points, rings, f, 0.05, steps=3, maxiter=1)
+    with pytest.warns(RuntimeWarning, match=rf"poisson: {stopped}"):  # a callback under jit
+        jax.block_until_ready(jax.jit(lambda g: lmm.poisson(points, rings, g, maxiter=1))(f))
+        jax.effects_barrier()
+    with warnings.catch_warnings():  # converged: silent (compiled in test_scale_covariance)
+        warnings.simplefilter("error")
+        lmm.poisson(points, rings, f)
+        lmm.heat(points, rings, f, 0.05)
 
 
 def test_bad_arguments(ellipsoid):

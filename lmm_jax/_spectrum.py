@@ -63,11 +63,16 @@ def _check_mass(m_diag) -> None:
         )
 
 
-def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
-    """The k smallest eigenpairs of ``S v = lambda M v`` on the host (NumPy in, NumPy out)."""
+def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method, traced=False):
+    """The k smallest eigenpairs of ``S v = lambda M v`` on the host (NumPy in, NumPy out).
+
+    ``traced``: called through ``pure_callback``, where a singular mass matrix gives NaN, as in
+    the JAX methods under ``jit``: an exception raised in a callback reaches the caller as an
+    internal runtime error, with a logged traceback, instead of the ``ValueError``.
+    """
     dtype = np.asarray(s_diag).dtype
     n = np.shape(s_diag)[0]
-    if not _finite(s_diag, s_off, m_diag, m_off):
+    if not _finite(s_diag, s_off, m_diag, m_off) or (traced and np.any(np.asarray(m_diag) <= 0)):
         return np.full(k, np.nan, dtype), np.full((n, k), np.nan, dtype)
     _check_mass(m_diag)
     s, m = _host_matrices(s_diag, s_off, m_diag, m_off, cols)
@@ -75,7 +80,8 @@ def _host_eigs(s_diag, s_off, m_diag, m_off, cols, *, k, method):
         vals, vecs = scipy.linalg.eigh(s.toarray(), m.toarray(), subset_by_index=[0, k - 1])
     else:
         # Shift slightly below zero: S - sigma M is then positive definite even though S is
-        # singular (constants), and the eigenvalues nearest sigma are the smallest ones.
+        # singular (constants), and the eigenvalues nearest sigma are the smallest ones. The
+        # shift is relative to the mean of diag(M^-1 S), so it scales with the eigenvalues.
         sigma = -1e-6 * float(s.diagonal().sum() / m.diagonal().sum())
         v0 = np.random.default_rng(0).standard_normal(n)
         try:
@@ -320,17 +326,59 @@ def _on_host(fn, shapes, *args):
     return jax.pure_callback(fn, shapes, *args, vmap_method="sequential")
 
 
+def _mass_exponent(m: RingMatrix) -> jax.Array:
+    """The integer ``a`` with ``4^a`` within a factor 4 of the mean of ``M``'s diagonal (0 when
+    that mean is zero or not finite: NaN, or a singular ``M``, is dealt with later)."""
+    top = jnp.max(m.diagonal)
+    mean = jnp.mean(m.diagonal / top) * top  # no float32 overflow in the sum at large scales
+    mean = jnp.where(jnp.isfinite(mean) & (mean > 0), mean, 1.0)
+    return jnp.frexp(mean)[1] // 2  # mean = f 2^e with 1/2 <= f < 1, and 2a is e or e - 1
+
+
+def _pow2(exponent, dtype):
+    """``2^exponent``, exactly (``ldexp`` sets the binary exponent)."""
+    return jnp.ldexp(jnp.ones((), dtype), exponent)
+
+
+def _normalised(m: RingMatrix, a) -> RingMatrix:
+    """``M / 4^a``: exact, a power of two."""
+    f = _pow2(-2 * a, m.diagonal.dtype)
+    return RingMatrix(m.diagonal * f, None if m.offdiag is None else m.offdiag * f, m.columns)
+
+
 def _solve(s: RingMatrix, m: RingMatrix, k: int, method: str):
+    """The k smallest eigenpairs, solved as ``S v' = lambda' M' v'`` with ``M' = M / 4^a``.
+
+    The mass matrix scales as c^2 with the points (the stiffness matrix not at all), and the
+    solvers are not scale-invariant: ARPACK's convergence test is absolute for Ritz values
+    below eps^(2/3) (those of ``(S - sigma M)^-1 M`` are ~ c^2, so it skipped members of
+    clusters from 1e-6 down and failed at 1e-55), and LOBPCG's convergence test squares
+    residuals and row sums of ``M^-1 S``, ~ 1/c^2, which in float32 overflowed at 1e-10 and
+    underflowed at 1e10 (either way a random start passed as converged). With ``M'`` of mean
+    diagonal ~ 1 they see the same problem at every scale; ``lambda = lambda' / 4^a`` and
+    ``v = v' / 2^a`` (so ``v^T M v = v'^T M' v'``) are exact, powers of two.
+    """
     if method.startswith("jax") and not isinstance(m.diagonal, jax.core.Tracer):
         _check_mass(m.diagonal)  # traced, a zero row gives NaN (its values cannot be seen)
+    a = _mass_exponent(m)
+    m = _normalised(m, a)
     if method == "jax-dense":
-        return _jax_dense(s, m, k)
-    if method == "jax-lobpcg":
-        return _jax_lobpcg(s, m, k)
-    n, dtype = s.diagonal.shape[0], s.diagonal.dtype
-    shapes = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype))
-    host = functools.partial(_host_eigs, k=k, method=method)
-    return _on_host(host, shapes, *_matrix_parts(s, m))
+        vals, vecs = _jax_dense(s, m, k)
+    elif method == "jax-lobpcg":
+        vals, vecs = _jax_lobpcg(s, m, k)
+    else:
+        n, dtype = s.diagonal.shape[0], s.diagonal.dtype
+        shapes = (jax.ShapeDtypeStruct((k,), dtype), jax.ShapeDtypeStruct((n, k), dtype))
+        parts = _matrix_parts(s, m)
+        traced = any(isinstance(p, jax.core.Tracer) for p in parts)
+        host = functools.partial(_host_eigs, k=k, method=method, traced=traced)
+        vals, vecs = _on_host(host, shapes, *parts)
+    # A zero row of M is refused above when its values can be seen; traced, NaN (the host
+    # callback returns NaN then, but the JAX solvers can give inf or finite values).
+    ok = jnp.all(m.diagonal > 0)
+    dtype = vals.dtype
+    vals = jnp.where(ok, vals * _pow2(-2 * a, dtype), jnp.nan)
+    return vals, jnp.where(ok, vecs * _pow2(-a, dtype), jnp.nan)
 
 
 def _matrices(points, rings, lumped, symmetrize):
@@ -351,11 +399,17 @@ def _eigs_fwd(k, lumped, symmetrize, method, points, rings):
 def _eigs_bwd(k, lumped, symmetrize, method, res, cotangents):
     points, rings, vals, vecs, s, m = res
     g_vals, g_vecs = cotangents
+    # The adjoint vectors of the problem normalised as in _solve are those of the original
+    # (its bordered matrix is diag(I, 2^e) times the normalised one times diag(I, 2^e)), and
+    # the normalised bordered solve is as well scaled at every scale.
+    e = _mass_exponent(m)
+    m_n = _normalised(m, e)
+    vals_n, vecs_n = vals * _pow2(2 * e, vals.dtype), vecs * _pow2(e, vecs.dtype)
     if method == "jax-dense":
-        w = _jax_adjoint(s, m, vals, vecs, g_vecs)
+        w = _jax_adjoint(s, m_n, vals_n, vecs_n, g_vecs)
     else:
         shape = jax.ShapeDtypeStruct(vecs.shape, vecs.dtype)
-        w = _on_host(_host_adjoint, shape, *_matrix_parts(s, m), vals, vecs, g_vecs)
+        w = _on_host(_host_adjoint, shape, *_matrix_parts(s, m_n), vals_n, vecs_n, g_vecs)
     # g^T dv = -w^T (dS - lambda dM) v - (g^T v) (v^T dM v) / 2, and d lambda =
     # v^T (dS - lambda dM) v: all bilinear in dS and dM with fixed vectors.
     a = g_vals * vecs - w
@@ -386,6 +440,11 @@ def eigs(
 
     Closed surfaces and surfaces with boundary alike: the weak form (eq. 21-22) imposes the
     natural (Neumann) boundary condition on open rings.
+
+    Scale-invariant in every method and dtype: points scaled by ``c`` give eigenvalues
+    ``lambda / c^2`` and eigenvectors ``v / c`` to rounding (every method solves with the mass
+    matrix divided by a power of four near its mean diagonal and maps back exactly), over the
+    whole coordinate range the kernels accept.
 
     Args:
         points: ``(N, n)`` float32 or float64.
@@ -452,7 +511,8 @@ def eigs(
     Raises:
         TypeError / ValueError: bad ``k``, ``method``, ``symmetrize`` or points; a mass
             matrix with a zero row (points moved onto each other: every triangle at a point
-            degenerate; under ``jit`` the JAX methods give NaN there); in the backward pass,
+            degenerate; under ``jit``, where the values cannot be checked first, every method
+            gives NaN there); in the backward pass,
             ``ValueError`` for an eigenvector of a repeated eigenvalue.
         RuntimeError: the shift-invert factorization failed, or ARPACK or LOBPCG did not
             converge (in eager mode; under ``jit`` the same message arrives wrapped by the

@@ -227,6 +227,65 @@ def test_invariance(ellipsoid, rng):
         np.testing.assert_allclose(vals, base * factor, rtol=1e-8)
 
 
+@pytest.mark.parametrize(
+    ("method", "lumped"),
+    [
+        ("sparse", True),
+        ("sparse", False),
+        ("dense", True),
+        ("jax-dense", True),
+        ("jax-lobpcg", True),
+    ],
+)
+def test_eigenpairs_scale_as_one_over_c_squared(method, lumped):
+    """Scaled points give ``lambda / c^2`` and M-orthonormal eigenvectors at every scale. The
+    shift-invert path skipped members of the icosphere's repeated eigenvalues at 1e-9, 1e-6
+    and 2^-20 (ARPACK's convergence test is absolute for Ritz values below eps^(2/3), and
+    those of ``(S - sigma M)^-1 M`` are ~ c^2)."""
+    points = lmm.icosphere(4)
+    rings = lmm.build_rings(points)
+    base = np.asarray(lmm.eigs(points, rings, 10, lumped=lumped, method=method)[0])
+    for c in (1e-9, 1e-6, 2.0**-20, 1e6):
+        scaled = c * points
+        vals, vecs = lmm.eigs(scaled, rings, 10, lumped=lumped, method=method)
+        vals = np.asarray(vals) * c**2
+        np.testing.assert_allclose(vals[1:], base[1:], rtol=1e-9, err_msg=f"c={c:g}")
+        assert abs(vals[0]) <= 1e-9 * base[1], c
+        mass = lmm.mass_matrix(scaled, rings, lumped=lumped)
+        gram = np.asarray(vecs.T @ (mass @ vecs))
+        np.testing.assert_allclose(gram, np.eye(10), atol=1e-9, err_msg=f"c={c:g}")
+
+
+def test_shift_invert_at_tiny_scales():
+    """At 1e-55 (inside the float64 kernels' range) ARPACK stopped with "starting vector is
+    zero", reported as a singular factorization; on random points at 1e-12 and 1e-14 an
+    eigenvalue was skipped (0.19% off)."""
+    points = lmm.icosphere(4)
+    rings = lmm.build_rings(points)
+    base = np.asarray(lmm.eigs(points, rings, 10, method="sparse")[0])
+    vals = np.asarray(lmm.eigs(1e-55 * points, rings, 10, method="sparse")[0]) * 1e-110
+    np.testing.assert_allclose(vals[1:], base[1:], rtol=1e-9)
+    points = lmm.random_sphere(300, seed=0)
+    rings = lmm.build_rings(points)
+    base = np.asarray(lmm.eigs(points, rings, 6, method="sparse")[0])
+    for c in (1e-12, 1e-14):
+        vals = np.asarray(lmm.eigs(c * points, rings, 6, method="sparse")[0]) * c**2
+        np.testing.assert_allclose(vals[1:], base[1:], rtol=1e-9, err_msg=f"c={c:g}")
+
+
+@pytest.mark.parametrize("c", [1e15, 1e10, 1e-10, 1e-14])
+def test_float32_jax_lobpcg_at_large_and_small_scales(c):
+    """float32 LOBPCG was 86x off at 1e15, 1e-10 and 1e-14 and 0.94 at 1e10 (its convergence
+    test squares residuals and row sums of M^-1 S, ~ 1/c^2, which over- or underflowed float32);
+    against float32 ``"dense"`` (solved in float64 from the same float32 matrices)."""
+    points = (c * lmm.random_sphere(300, seed=0)).astype(np.float32)
+    rings = lmm.build_rings(points)
+    ref = np.asarray(lmm.eigs(points, rings, 5, method="dense")[0], np.float64) * c**2
+    vals, _ = lmm.eigs(points, rings, 5, method="jax-lobpcg")
+    assert vals.dtype == jnp.float32
+    np.testing.assert_allclose(np.asarray(vals, np.float64)[1:] * c**2, ref[1:], rtol=1e-3)
+
+
 def test_bad_k(ellipsoid):
     points, rings = ellipsoid
     for k, err in ((0, ValueError), (-1, ValueError), (600, ValueError), (2.5, TypeError)):
@@ -254,6 +313,32 @@ def test_collapsed_ring_is_named(ellipsoid):
     with pytest.raises(ValueError, match="no triangles .* too small a fixed k"):
         with pytest.warns(UserWarning, match="connected components"):
             lmm.eigs(tiny, lmm.build_rings(tiny, 3), 5)
+
+
+def test_degenerate_geometry_under_jit_gives_nan():
+    """Points collapsed onto a line or onto one point, with the rings of the good cloud: the
+    mass matrix is zero. Eagerly every method names it; under jit, where its values cannot be
+    seen before the solve, every method returns NaN (the host ones raised inside their
+    callback, an internal runtime error), and so does the gradient."""
+    points = lmm.random_sphere(300, seed=0)
+    rings = lmm.build_rings(points)
+    line = np.zeros_like(points)
+    line[:, 0] = points[:, 0]
+    methods = ("dense", "sparse", "jax-dense")  # jax-lobpcg gave NaN already (slow to compile)
+
+    @jax.jit
+    def solve(p):  # one compilation for all
+        pairs = [lmm.eigs(p, rings, 4, method=method) for method in methods]
+        return pairs, jax.grad(lambda q: jnp.sum(lmm.eigs(q, rings, 4)[0]))(p)
+
+    for bad in (line, np.zeros_like(points)):
+        for method in (*methods, "jax-lobpcg"):
+            with pytest.raises(ValueError, match="mass matrix is singular"):
+                lmm.eigs(bad, rings, 4, method=method)
+        pairs, grad = solve(jnp.asarray(bad))
+        for method, (vals, vecs) in zip(methods, pairs, strict=True):
+            assert np.isnan(np.asarray(vals)).all() and np.isnan(np.asarray(vecs)).all(), method
+        assert np.isnan(np.asarray(grad)).all()
 
 
 def test_disconnected_cloud_warns_and_has_one_zero_per_component():

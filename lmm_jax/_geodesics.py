@@ -24,13 +24,17 @@ and goes on from there. A step whose surface fit bends away by more than
 the step (a quadratic extrapolated wildly) stays in the chart's plane. A step whose nearest
 cloud point has a larger distance than the last one's, or a smaller one by more than the step
 allows (it left the surface for another face within the fits), is taken back for a way down
-the rings by a step. Measured: pi within
+the rings by a step. In R^3 the fits leave out the points that face the path's nearest point
+across the outside (the other face of a gap below their reach: ring normals more than 90
+degrees apart, each on the outer side of the other); near two unit spheres 0.01-0.04 apart
+the paths were 0.7-9% long, now at most 0.8%. Measured: pi within
 0.015% on the paper's spheres and on random spheres in R^10 (worst of 3 seeds, 1004 to 16004
 points); from the tail of spot (on its symmetry plane) 0.09% against 7% when following the
-fit; over 60 random pairs on spot a median of 0.13%, a mean of 0.25% and a worst of 2.4%
-against the exact polyhedral geodesic (22% before the last two rules, 10% when a path that ran
-into a ridge went straight on along it), on cheburashka (creases, touching parts) a median of
-0.80% over 40 pairs (4.2%, and 7 never arrived, before these rules; 1.1% before the last).
+fit; over 60 random pairs on spot a median of 0.12%, a mean of 0.23% and a worst of 1.6%
+against the exact polyhedral geodesic (22% before the rules of the surface fit's bend and
+the steepest neighbour, 10% when a path that ran into a ridge went straight on along it), on
+cheburashka (creases, touching parts) a median of 0.70% over 40 pairs (4.2%, and 7 never
+arrived, before the rules from the squared distance on; 1.1% before the last two).
 This runs on the host (NumPy/SciPy): a path is a short sequence of small least-squares fits, not
 a kernel over the cloud, and it is not differentiated.
 """
@@ -43,7 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _validate
-from ._rings import Rings
+from ._rings import Rings, _facing
 
 __all__ = ["geodesic_path"]
 
@@ -146,13 +150,32 @@ def _down_the_rings(dist, nbrs, nmask, start: int, drop: float) -> list:
     return down
 
 
+def _ring_normals(pts, tri, mask) -> np.ndarray:
+    """Unit oriented ring normals ``(N, 3)`` (0 where a ring has no area)."""
+    q = pts[tri]
+    normal = (np.cross(q[:, :, 1] - q[:, :, 0], q[:, :, 2] - q[:, :, 0]) * mask[..., None]).sum(1)
+    length = np.linalg.norm(normal, axis=1, keepdims=True)
+    return normal / np.where(length > 0, length, 1.0)
+
+
+def _same_side(pts, unit_normal, centre: int, idx: np.ndarray) -> np.ndarray:
+    """``idx`` less the points that face ``centre`` across the outside (ring normals more
+    than 90 degrees apart, each point on the outer side of the other: the other face of a gap
+    below the fits' reach, see ``_rings._facing``), unless fewer than 6 would remain. The
+    back-to-back faces of a thin part are kept: a path round its rim needs both."""
+    away = _facing(pts, unit_normal, centre, idx, 0.0, True)
+    return idx[~away] if np.count_nonzero(~away) >= 6 else idx
+
+
 def _check_units(pts, dist, nbrs, nmask) -> None:
     """The distance map's change along the ring edges against their lengths: a distance in
-    the points' units changes by about two thirds of an edge's length (the mean of ``|cos|``
-    over directions in the plane), a map in other units by far more or less."""
+    the points' units changes by 0.6-0.8 of an edge's length at the median (``|cos|`` of
+    the angle between the edge and the gradient, over directions in the plane), a map in
+    other units by far more or less."""
     rows = np.broadcast_to(np.arange(len(pts))[:, None], nbrs.shape)
     i, j = rows[nmask], nbrs[nmask]
-    ok = np.isfinite(dist[i]) & np.isfinite(dist[j])
+    # Not the edges within a source region (no change there) nor those to unreachable points.
+    ok = np.isfinite(dist[i]) & np.isfinite(dist[j]) & ((dist[i] > 0) | (dist[j] > 0))
     if np.count_nonzero(ok) < 10:
         return
     rate = np.median(
@@ -161,7 +184,7 @@ def _check_units(pts, dist, nbrs, nmask) -> None:
     if not 0.2 <= rate <= 2.0:
         raise ValueError(
             f"distance changes by {rate:.3g} times the length of a ring edge at the median "
-            "(a distance in the points' units: about 0.6); give the distance in the units of "
+            "(a distance in the points' units: 0.6-0.8); give the distance in the units of "
             "points, e.g. from lmm_jax.distance(points, rings, source)"
         )
 
@@ -266,6 +289,7 @@ def geodesic_path(
     pts, dist, current = pts / unit, dist / unit, current / unit
     step, radius, edge = step / unit, radius / unit, edge / unit
     tree, source_tree = cKDTree(pts), cKDTree(pts[sources])
+    unit_normal = _ring_normals(pts, tri, mask) if rings.dim == 3 else None
     reachable = np.isfinite(dist)
     off, nearest_point = tree.query(current, k=1)
     if off > edge:  # the first fits would be of points far away (and of few: "raise radius")
@@ -309,6 +333,8 @@ def geodesic_path(
         last, last_off = near[0], offs[0]
         far = np.asarray(tree.query_ball_point(current, radius), dtype=np.int64)
         far = far[reachable[far]]
+        if unit_normal is not None:
+            near, far = (_same_side(pts, unit_normal, near[0], x) for x in (near, far))
         if far.size < 6:
             raise ValueError(
                 f"fewer than 6 reachable points within radius={radius * unit:.3g} of the path; "

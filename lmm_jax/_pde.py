@@ -126,10 +126,10 @@ def _cg(operator, b, x0, tol, maxiter):
 
 def _report(name: str, tol: float, maxiter: int, residual) -> None:
     """Warn if a solve stopped at ``maxiter`` before ``tol`` (``residual`` > 0 from
-    :func:`_cg`; one per step, and an array of them under ``vmap``). The result is still an
-    approximation (CG's error decreases in every step, in the operator's norm), so a warning
-    rather than the RuntimeError of eigs' solvers; ``warnings.simplefilter("error")`` makes it
-    one."""
+    :func:`_cg`; one per step; under ``vmap`` each batch element reports on its own). The
+    result is still an approximation (CG's error decreases in every step, in the operator's
+    norm), so a warning rather than the RuntimeError of eigs' solvers;
+    ``warnings.simplefilter("error")`` makes it one."""
     residual = np.asarray(residual).reshape(-1)
     stopped = np.count_nonzero(residual > 0)
     if stopped:
@@ -150,7 +150,7 @@ def _check_converged(name, tol, maxiter, n_points, residual) -> None:
     if isinstance(residual, jax.core.Tracer):
         # Called only when a solve stopped: a callback on every call added 0.5 ms to a jitted
         # Poisson solve of 0.9 ms (300 points, CPU), behind the cond 0.13 ms. Under vmap the
-        # cond becomes a select and the callback runs each time: _report looks at residuals.
+        # callback runs per batch element: one warning for each that stopped.
         report = functools.partial(_report, name, tol, maxiter)
         jax.lax.cond(
             jnp.any(residual > 0),

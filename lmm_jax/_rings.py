@@ -571,6 +571,7 @@ def _orient_rings(
     votes=None,
     when: str = "disagree",
     prior=None,
+    is_open=None,
 ):
     """Choose each ring's orientation so that rings sharing a triangle traverse it alike.
 
@@ -596,9 +597,11 @@ def _orient_rings(
     out), and ``when="check"`` where the votes of a sample of rings disagree among themselves
     (see ``_VOTE_SAMPLE``) or, given the signs ``prior`` (+1 keep, -1 reverse, 0 rebuilt
     since) of a pass that passed that check, where a part of the rings kept since turns over
-    against the rest. Returns ``(flip, conflict, labels, voted, checked)``: rings to
-    reverse, rings that still disagree with a neighbour (non-orientable surface or
-    inconsistent rings), the connected component of each point, the rings whose side the
+    against the rest; both only in the components with no open ring (``is_open``), where
+    ray parity means something. Returns ``(flip, conflict, labels,
+    voted, checked)``: rings to reverse, rings that still disagree with a neighbour
+    (non-orientable surface or inconsistent rings), the connected component of each point,
+    the rings whose side the
     votes decided against the propagated signs, and whether the sample called for the votes.
     """
     n_pts = points.shape[0]
@@ -678,7 +681,12 @@ def _orient_rings(
         agree_n = np.bincount(labels[rows], said > 0, n_comp)
         disagree_n = np.bincount(labels[rows], said < 0, n_comp)
         noise = np.maximum(2, _VOTE_NOISE * (agree_n + disagree_n)) if prior is None else 1
-        checked = bool((np.minimum(agree_n, disagree_n) >= noise).any())
+        # On an open surface a ray's parity says nothing: the votes of a noisy hemisphere
+        # whose rings all agreed turned patches of it over (35-55 of 2000 rings, of which
+        # under 1% were open: no share of open rings tells it from a closed surface with a few
+        # left open, which is then not checked).
+        closed = np.bincount(labels, is_open, n_comp) == 0 if is_open is not None else True
+        checked = bool((closed & (np.minimum(agree_n, disagree_n) >= noise)).any())
     if votes is not None and (bad.any() or checked or when == "always"):
         vote = votes(t)
 
@@ -1200,7 +1208,9 @@ def _local_rings(points, frames, centres, nbr, priority):
     (infinite for an open ring), beyond which no further point can change the ring.
     Internally slot-major ``(K, M)``, so that every step is contiguous over the rings.
     """
-    nbr = nbr[:, (nbr >= 0).any(axis=0)]  # trailing padding columns off
+    keep = (nbr >= 0).any(axis=0)  # trailing padding columns off, but one at least: in a
+    keep[:1] = True  # pass that leaves out facing points, a ring can lose every candidate
+    nbr = nbr[:, keep]
     m_rows, width = nbr.shape
     cols = np.arange(m_rows)
     padding = nbr < 0
@@ -2312,6 +2322,7 @@ def build_rings(
             votes=votes if dim == 3 else None,
             when=when,
             prior=prior,
+            is_open=is_open,
         )
         if dim == 3:
             flip ^= _outward(pts, normal, flip, labels)[labels]

@@ -210,7 +210,7 @@ def test_path_converges_with_the_step_near_a_thin_part():
     exact = 0.21310  # the polyhedral geodesic on spot's mesh (libigl's exact_geodesic)
     for step in (0.5 * h, 0.25 * h, 0.1 * h, 0.05 * h):
         length = _path_length(lmm.geodesic_path(points, rings, d, 2874, step=step))
-        assert abs(length / exact - 1) < 0.035, step  # measured 3.1%, 2.5%, 0.9%, 1.4%
+        assert abs(length / exact - 1) < 0.035, step  # measured 3.0%, 2.5%, 1.1%, 1.3%
 
 
 def test_path_leaves_a_ridge_it_runs_into():
@@ -236,15 +236,16 @@ def test_path_does_not_follow_a_wild_surface_fit():
 
 def test_path_near_a_touching_sphere_stays_on_its_own():
     """Two unit spheres 0.04 apart (3000 points each, spacing 0.065): near the contact the
-    fits take in points of the other sphere. From near the contact towards sources on the
-    first sphere, two steps there climbed the distance map onto the other sphere, and the
-    paths came out 9.8% and 15.2% long (the distance map itself is within 0.9%). Such a step,
-    or one that falls by more than it moves, now goes down the rings instead."""
+    fits took in points of the other sphere, and from near the contact towards sources on the
+    first sphere the paths came out 9.8% and 15.2% long (the distance map itself is within
+    0.9%). Taking back the steps that climbed the distance map onto the other sphere brought
+    them to 3.2% and 9.0%; leaving the other sphere's points, which face the path's across
+    the gap, out of the fits to 0.0% and 0.8%."""
     a = lmm.random_sphere(3000, seed=1)
     points = np.concatenate([a, lmm.random_sphere(3000, seed=2) + [2.04, 0, 0]])
     rings = lmm.build_rings(points)
-    cases = (((0, 1, 0), (1, -0.1, 0.1), 0.05), ((0, 0, -1), (1, 0.05, 0.2), 0.12))
-    for source, start, tol in cases:  # measured 3.2% and 9.0%
+    cases = (((0, 1, 0), (1, -0.1, 0.1), 0.005), ((0, 0, -1), (1, 0.05, 0.2), 0.015))
+    for source, start, tol in cases:  # measured 0.00% and 0.76%
         s, t = (int(np.argmax(a @ (np.array(v) / np.linalg.norm(v)))) for v in (source, start))
         path = lmm.geodesic_path(points, rings, lmm.distance(points, rings, s), t)
         exact = np.arccos(a[s] @ a[t])
@@ -472,6 +473,13 @@ def test_bad_path_input(ellipsoid, two_spheres):
     for start in (400, far[400]):  # a point start gave OverflowError: int(4 * inf / step)
         with pytest.raises(ValueError, match="not connected"):
             lmm.geodesic_path(far, far_rings, far_d, start)
+    # A source region: the distance is 0 on many ring edges, which the units check must not
+    # count (with 65% of the points sources it said the distance changed by 0).
+    ico = lmm.icosphere(10)
+    ico_rings = lmm.build_rings(ico)
+    region = lmm.distance(ico, ico_rings, np.flatnonzero(ico[:, 2] < 0.3))
+    path = lmm.geodesic_path(ico, ico_rings, region, int(np.argmax(ico[:, 2])))
+    assert abs(_path_length(path) - np.arccos(0.3)) < 0.1  # its last segment: up to h = 0.12
     # On a cloud of fewer than 12 points the default fits take them all (it said "k must be
     # in [6, 8]", though k was not given); below 6 there is no quadratic fit.
     small = lmm.random_sphere(8, seed=0)

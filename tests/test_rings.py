@@ -234,6 +234,25 @@ def test_a_small_sphere_bridged_to_a_large_one_comes_out_outward(radius, gap, se
     assert float(lmm.volume(points, rings)) == pytest.approx(expected, rel=0.01)
 
 
+@pytest.mark.parametrize("noise_seed", [5, 7, 8])
+def test_a_noisy_open_surface_keeps_its_orientation(noise_seed):
+    """A random hemisphere (2000 points) with noise of a fifth of its spacing: thick PCA
+    neighbourhoods, so the orientation is checked by ray votes, which say nothing on an open
+    surface. They had turned patches over (seeds 5 and 8: 35 and 55 rings inward, 60 and 69
+    flagged as disagreeing, where all rings had agreed); the check now skips components with
+    open rings. With seed 7 the gap pass left a ring no candidate, and the ring kernel
+    raised "attempt to get argmax of an empty sequence"."""
+    clean = lmm.random_hemisphere(2000, seed=1)
+    points = clean + 0.01 * np.random.default_rng(noise_seed).standard_normal(clean.shape)
+    rings = lmm.build_rings(points)
+    tris, mask = np.asarray(rings.triangles), np.asarray(rings.triangle_mask)
+    p = points[tris]
+    normal = (np.cross(p[:, :, 1] - p[:, :, 0], p[:, :, 2] - p[:, :, 0]) * mask[..., None]).sum(1)
+    up = np.einsum("ij,ij->i", normal, points) > 0
+    assert min(up.sum(), (~up).sum()) <= 5  # measured 1-4
+    assert rings.stats()["orientation_conflicts"] <= 3 and rings.stats()["ray_parity"] == 0
+
+
 def test_facing_rings_weaken_a_bridge_across_a_narrow_gap():
     """Two unit spheres 0.1 apart (about two thirds of the spacing of their 3000 points each):
     the first rings bridge the gap and give a spurious low mode; rebuilding the rings that

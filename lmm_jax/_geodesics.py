@@ -47,7 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _validate
-from ._rings import Rings, _facing
+from ._rings import Rings, _facing, _oriented_units, _ring_normals
 
 __all__ = ["geodesic_path"]
 
@@ -148,14 +148,6 @@ def _down_the_rings(dist, nbrs, nmask, start: int, drop: float) -> list:
         down.append(j)
         i = j
     return down
-
-
-def _ring_normals(pts, tri, mask) -> np.ndarray:
-    """Unit oriented ring normals ``(N, 3)`` (0 where a ring has no area)."""
-    q = pts[tri]
-    normal = (np.cross(q[:, :, 1] - q[:, :, 0], q[:, :, 2] - q[:, :, 0]) * mask[..., None]).sum(1)
-    length = np.linalg.norm(normal, axis=1, keepdims=True)
-    return normal / np.where(length > 0, length, 1.0)
 
 
 def _same_side(pts, unit_normal, centre: int, idx: np.ndarray) -> np.ndarray:
@@ -289,7 +281,7 @@ def geodesic_path(
     pts, dist, current = pts / unit, dist / unit, current / unit
     step, radius, edge = step / unit, radius / unit, edge / unit
     tree, source_tree = cKDTree(pts), cKDTree(pts[sources])
-    unit_normal = _ring_normals(pts, tri, mask) if rings.dim == 3 else None
+    unit_normal = _oriented_units(_ring_normals(pts, tri), False) if rings.dim == 3 else None
     reachable = np.isfinite(dist)
     off, nearest_point = tree.query(current, k=1)
     if off > edge:  # the first fits would be of points far away (and of few: "raise radius")

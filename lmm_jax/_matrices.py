@@ -44,14 +44,18 @@ class RingMatrix:
     def shape(self) -> tuple[int, int]:
         """``(N, N)``. A batch of matrices (from ``jax.vmap``) has none: its methods are
         those of one matrix, so use them inside the vmapped function."""
+        self._one()
+        n = self.diagonal.shape[-1]
+        return (n, n)
+
+    def _one(self) -> None:
+        """Refuse a batch of matrices, which every method would treat as one."""
         if self.diagonal.ndim != 1:
             raise ValueError(
                 f"this RingMatrix holds a batch of {self.diagonal.shape[:-1]} matrices (from "
                 "jax.vmap): use its methods inside the vmapped function, or index one first, "
                 "e.g. jax.tree_util.tree_map(lambda a: a[0], matrix)"
             )
-        n = self.diagonal.shape[-1]
-        return (n, n)
 
     def matvec(self, x: jax.Array) -> jax.Array:
         """``A @ x`` for real ``x`` of shape ``(N,)`` or ``(N, ...)``, in the matrix's dtype;
@@ -71,7 +75,7 @@ class RingMatrix:
 
     def sum(self) -> jax.Array:
         """Sum of all entries (``1^T A 1``)."""
-        self.shape  # noqa: B018 - refuses a batch, whose entries it would all add up
+        self._one()  # it would add up the whole batch
         total = jnp.sum(self.diagonal)
         return total if self.offdiag is None else total + jnp.sum(self.offdiag)
 

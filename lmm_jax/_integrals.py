@@ -174,15 +174,10 @@ def volume(
             an unknown method; in float32, coordinates beyond ``1e-12 .. 1e12`` (a volume
             grows as the cube of the size: it came out inf, NaN or 0 there).
     """
-    points = _validate.kernel_points(points, rings)
-    big = _validate._magnitude(points)
-    if points.dtype == jnp.float32 and big is not None and not (big == 0 or 1e-12 <= big <= 1e12):
-        raise ValueError(
-            f"points has coordinates of magnitude up to {big:.3g}, outside float32 volume's "
-            "range (about 1e-12 .. 1e12: the volume grows as the cube of the size); rescale "
-            f"the cloud, e.g. points / {big:.3g}, and the volume back by the cube, or use "
-            "float64"
-        )
+    # A volume grows as the cube of the size: in float32 it came out inf, NaN or 0 inside the
+    # kernels' range.
+    ranges = _validate._KERNEL_RANGE | {"float32": (1e-12, 1e12)}
+    points = _validate.kernel_points(points, rings, ranges, "{dtype} volume's")
     if method not in ("tetra", "pca"):
         raise ValueError(f"method must be 'tetra' or 'pca', got {method!r}")
     allow_open = _validate.flag("allow_open", allow_open)

@@ -2248,7 +2248,6 @@ def build_rings(
     else:
         given = _validate.host_normals(normals, pts.shape)[order]
         frames = _normal_frames(given)
-        thick = np.ones(1, bool)  # nothing measured: check
 
     def rebuild(todo, facing=None, cos_min=_FACING, exterior=False, cap=k_max):
         return _adaptive_rings(
@@ -2330,8 +2329,8 @@ def build_rings(
 
     # Only rings across a gap below the spacing can agree on a part turned inside out, and the
     # PCA neighbourhoods there are thick (they reach both faces): on a smooth cloud no sample
-    # of votes is needed.
-    check = "check" if thick.any() else "disagree"
+    # of votes is needed. Given normals measure nothing of the kind: then always checked.
+    check = "check" if normals is not None or thick.any() else "disagree"
     verts, tris, mask, normal, flip, conflict, voted, pattern, checked = assemble(when=check)
     if dim == 3 and normals is None:
         # Passes that use the oriented ring normals. The rebuilt rings can agree on a

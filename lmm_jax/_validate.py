@@ -164,11 +164,12 @@ def check_shape(points, rings) -> None:
         )
 
 
-def kernel_points(points, rings):
+def kernel_points(points, rings, ranges=None, label: str = "the {dtype} kernels'"):
     """Validate ``points`` against ``rings`` in a JAX kernel; returns a floating JAX array.
 
-    Shape and dtype are checked always (they are static under ``jit``); finiteness only when
-    the values are concrete, since a traced value cannot be inspected.
+    Shape and dtype are checked always (they are static under ``jit``); finiteness and the
+    magnitude only when the values are concrete, since a traced value cannot be inspected.
+    ``ranges`` narrows ``_KERNEL_RANGE`` for a kernel that needs it (named by ``label``).
     """
     if not hasattr(points, "shape") or not hasattr(points, "dtype"):
         points = np.asarray(points)
@@ -192,13 +193,13 @@ def kernel_points(points, rings):
     # rescaled (see _geometry._parts), so beyond these its areas came out inf or exactly 0.
     # float32 is rescaled, but areas and distances still leave its range: on a sphere of
     # radius 1e19 distances were 7% off and at 1e20 inf, at 1e-18 rings lost their area.
-    low, high = _KERNEL_RANGE[np.dtype(points.dtype).name]
+    low, high = (ranges or _KERNEL_RANGE)[np.dtype(points.dtype).name]
     if big is not None and not (big == 0 or low <= big <= high):
         raise ValueError(
-            f"points has coordinates of magnitude up to {big:.3g}, outside the "
-            f"{points.dtype} kernels' range (about {low:.0e} .. {high:.0e}); rescale the "
-            f"cloud, e.g. points / {big:.3g} (the rings do not depend on scale), and scale "
-            "the results back"
+            f"points has coordinates of magnitude up to {big:.3g}, outside "
+            f"{label.format(dtype=points.dtype)} range (about {low:.0e} .. {high:.0e}); "
+            f"rescale the cloud, e.g. points / {big:.3g} (the rings do not depend on scale), "
+            "and scale the results back"
         )
     if big is not None:
         check_match(points, rings)

@@ -202,7 +202,13 @@ def _build(
             f"for this cloud of N = {n_pts} points"
         )
     with progress.step("building rings" + (f" with K = {k}" if k else " (adaptive K)")) as step:
-        rings = lmm.build_rings(points, k, normals=normals, separate_gaps=args.gap_pass)
+        rings = lmm.build_rings(
+            points,
+            k,
+            normals=normals,
+            separate_gaps=args.gap_pass,
+            allow_isolated=args.allow_isolated,
+        )
         stats = rings.stats()
         step["note"] = f"K {stats['k_min']}..{stats['k_max']}, {stats['boundary']} open"
     return rings
@@ -598,6 +604,13 @@ def _parser() -> argparse.ArgumentParser:
         help="without --normals, in R^3: rebuild the rings that reach a point facing them "
         "across the outside (the other face of a gap thinner than the sampling, e.g. touching "
         "feet); --no-gap-pass keeps the first rings (see build_rings(separate_gaps=...))",
+    )
+    group.add_argument(
+        "--allow-isolated",
+        action="store_true",
+        help="keep points that no other ring lists and that lie more than twice their nearest "
+        "neighbour's spacing from it (outliers, refused by default; see "
+        "build_rings(allow_isolated=...))",
     )
     group.add_argument(
         "--x64",

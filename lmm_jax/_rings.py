@@ -171,6 +171,12 @@ _VOTE_NOISE = 0.005
 # points: at most 0.015 on 100k random unit-sphere points, 0.145 on 500, 0.11 on a torus and a
 # random ellipsoid; 0.7-0.9 where a small sphere lies 0.01-0.1 from a large one.
 _THICK = 0.25
+# An unlisted point (in no other ring) whose nearest neighbour is farther than this many times
+# that neighbour's spacing samples no surface: on clean clouds with k=None no point is
+# unlisted (a noisy hemisphere's few are at 0.5-0.9), and the largest ratio of any point was
+# 2.7 (100k i.i.d. sphere points); one point 0.1-1 off a unit sphere of 3000 points (1.5-14)
+# added 0.2-3% to its area.
+_ISOLATED = 2.0
 _ONE_KEY = 2**21  # below this many points one integer key orders triples (n**3 < 2**63)
 
 
@@ -2111,6 +2117,18 @@ def _caller_order(order, inv, verts, count, flip, mask, pattern):
     return out
 
 
+def _isolated(dist, idx, spacing, nmask, twin, in_ring) -> np.ndarray:
+    """Points whose nearest neighbour is more than ``_ISOLATED`` times that neighbour's
+    ``spacing`` away and that no other ring lists (by the pattern of :func:`_pattern`):
+    outliers, off the surface. Their own rings tie them to it with long triangles that no
+    other ring shares."""
+    far = np.flatnonzero(dist[:, 1] > _ISOLATED * _rows(spacing, idx[:, 1]))
+    listed = (in_ring.reshape(-1)[_rows(twin, far)] & _rows(nmask, far)).any(axis=1)
+    out = np.zeros(dist.shape[0], bool)
+    out[far[~listed]] = True
+    return out
+
+
 def build_rings(
     points,
     k: int | None = None,
@@ -2119,6 +2137,7 @@ def build_rings(
     k_max: int | None = None,
     normals=None,
     separate_gaps: bool = True,
+    allow_isolated: bool = False,
     verbose: bool = False,
 ) -> Rings:
     """Build the first rings of a point cloud (paper section 2.1, eq. 1-2).
@@ -2154,6 +2173,12 @@ def build_rings(
             rounds). Measured on cheburashka: eigenvalues 1..30 within 2.8% of FEM on its mesh
             instead of 5.2%; the spurious low mode of two unit spheres 0.1 apart 0.048 instead
             of 0.115. ``False`` skips it.
+        allow_isolated: with ``k=None``, points that no other point's ring lists and whose
+            nearest neighbour is more than twice that neighbour's spacing away (outliers off
+            the surface) are refused; ``True`` keeps them, tied to the surface by long
+            triangles of their own ring (one point 0.3 off a unit sphere of 3000 points adds
+            1.0% to its area, one 0.5 inside it 1.5%). With a fixed ``k`` they are not
+            looked for: small fixed K leaves ordinary points unlisted too.
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
@@ -2171,11 +2196,13 @@ def build_rings(
     Raises:
         TypeError: non-real or non-numeric points, non-integer ``k``.
         ValueError: wrong shape, too few points, NaN/inf, ``k`` out of range, duplicate
-            points, all points identical or collinear, degenerate neighbourhoods.
+            points, all points identical or collinear, degenerate neighbourhoods, isolated
+            points (the error's ``rows`` attribute lists them, in the caller's order).
     """
     pts = _validate.host_points(points)
     n_pts, dim = pts.shape
     separate_gaps = _validate.flag("separate_gaps", separate_gaps)
+    allow_isolated = _validate.flag("allow_isolated", allow_isolated)
     verbose = _validate.flag("verbose", verbose)
     k_max_default = k_max is None
     if k is None:
@@ -2224,6 +2251,7 @@ def build_rings(
         return d, inv[i]
 
     dist, idx = find(pts, min(max(k0, kp) + 2, n_pts))
+    spacing = dist[:, 1:7].mean(axis=1)  # each point's mean distance to its 6 nearest
     scale = np.sqrt(spread[0] / n_pts)
     dup = dist[:, 1] <= 1e-12 * scale
     if dup.any():
@@ -2344,7 +2372,6 @@ def build_rings(
             retried[rebuilt] |= REPAIR_FACING
             again = assemble(rebuilt, normal, when, pattern_now=False, before=flip)
             verts, tris, mask, normal, flip, conflict, voted, pattern, _ = again
-        spacing = dist[:, 1:7].mean(axis=1)  # the k-d tree's distances, in leaf order
         rebuilt = _retry_uncertain(pts, frames, ring, near, spacing, normal, flip, rebuild, find)
         if rebuilt.size:
             retried[rebuilt] |= REPAIR_NEIGHBOR_FRAME
@@ -2352,6 +2379,21 @@ def build_rings(
             verts, tris, mask, normal, flip, conflict, voted, pattern, _ = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
     *pattern, n_components = pattern()
+    if k is None and not allow_isolated:
+        isolated = _isolated(dist, idx, spacing, *pattern[1:4])[inv]
+        if isolated.any():
+            rows = np.flatnonzero(isolated)
+            err = ValueError(
+                f"points has {rows.size} isolated point(s) (rows "
+                f"{_validate._first_bad(isolated, 10)}): no other point's ring lists them, "
+                f"and each lies more than {_ISOLATED:g} times its nearest neighbour's "
+                "spacing from it, so they sample no surface (outliers) and their rings would "
+                "tie them to it with long triangles; remove them, e.g. points = "
+                "np.delete(points, err.rows, axis=0) with err the caught ValueError, or pass "
+                "allow_isolated=True (on the command line --allow-isolated) to keep them"
+            )
+            err.rows = rows
+            raise err
     repairs = (
         tie * REPAIR_TIE
         + (~certified & ~is_open) * REPAIR_UNCERTIFIED

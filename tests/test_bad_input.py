@@ -150,6 +150,35 @@ def test_duplicate_points_rejected(cloud):
         lmm.build_rings(points)
 
 
+@pytest.mark.parametrize(
+    "outliers", [[[0.0, 0.0, 1.3]], [[0.0, 0.0, 0.5]], [[0.0, 0.0, 10.0], [0.2, 0.1, 0.0]]]
+)
+def test_isolated_points_refused(outliers):
+    """Outliers off a closed surface, outside, inside and far off: each was stitched to the
+    sphere by a ring of long triangles that no other ring shares, adding 1.0%, 1.5% and 23%
+    to its area with nothing flagged. They are now refused, and the error lists them."""
+    sphere = lmm.random_sphere(3000, seed=10)
+    points = np.insert(sphere, [1500], outliers, axis=0)
+    rows = np.arange(1500, 1500 + len(outliers))
+    with pytest.raises(ValueError, match="isolated point.*outliers.*allow_isolated") as err:
+        lmm.build_rings(points)
+    assert np.array_equal(err.value.rows, rows)
+    # Kept on request, and then as before: their triangles add area.
+    kept = lmm.build_rings(points, allow_isolated=True)
+    assert float(lmm.area(points, kept)) > 1.009 * float(lmm.area(sphere, lmm.build_rings(sphere)))
+    cleaned = np.delete(points, err.value.rows, axis=0)
+    assert np.array_equal(cleaned, sphere)
+
+
+def test_points_near_the_surface_are_not_isolated():
+    """A point a few spacings off the surface is in other rings or near its neighbours: kept
+    (0.05 off a unit sphere of 3000 points, whose nearest-neighbour spacing is 0.03, adds
+    0.05% to its area)."""
+    sphere = lmm.random_sphere(3000, seed=10)
+    rings = lmm.build_rings(np.concatenate([sphere, [[0.0, 0.0, 1.05]]]))
+    assert rings.n_points == 3001
+
+
 def test_float32_volume_at_extreme_sizes(cloud):
     """A volume grows as the cube of the size: in float32 it came out 2.7% low at 1e-12 (its
     tetrahedra below float32's normal range), inf at 1e13 and NaN from 1e14, inside the

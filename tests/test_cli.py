@@ -284,6 +284,16 @@ def test_info_gap_pass_can_be_turned_off(tmp_path, capsys):
     assert facing["--gap-pass"] > 0 and facing["--no-gap-pass"] == 0
 
 
+def test_info_refuses_isolated_points_unless_allowed(tmp_path, capsys):
+    points = np.concatenate([lmm.random_sphere(3000, seed=10), [[0.0, 0.0, 1.5]]])
+    np.save(tmp_path / "outlier.npy", points)
+    code, out, err = run(capsys, "info", tmp_path / "outlier.npy")
+    assert code == 2 and out == ""
+    assert "isolated point(s) (rows 3000)" in err and "--allow-isolated" in err
+    code, out, err = run(capsys, "info", tmp_path / "outlier.npy", "--allow-isolated")
+    assert code == 0, err
+
+
 def test_info_with_normals_from_the_file(sphere, tmp_path, capsys):
     points, _, area, _ = sphere
     np.savetxt(tmp_path / "oriented.xyz", np.hstack([points, -2.0 * points]))
@@ -436,7 +446,7 @@ def test_help_explains_every_option(capsys):
     assert main(["spectrum", "--help"]) == 0
     text = capsys.readouterr().out
     options = "--count --out --plot --neighbors --gap-pass --no-gap-pass --x64 --no-x64 --quiet"
-    options += " --columns --mass"
+    options += " --columns --mass --allow-isolated"
     for option in options.split() + ["--symmetrize", "--method", ".ply", "lmm-jax[io]"]:
         assert option in text, option
     assert main(["distance", "--help"]) == 0

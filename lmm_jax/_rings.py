@@ -171,12 +171,14 @@ _VOTE_NOISE = 0.005
 # points: at most 0.015 on 100k random unit-sphere points, 0.145 on 500, 0.11 on a torus and a
 # random ellipsoid; 0.7-0.9 where a small sphere lies 0.01-0.1 from a large one.
 _THICK = 0.25
-# An unlisted point (in no other ring) whose nearest neighbour is farther than this many times
-# that neighbour's spacing samples no surface: on clean clouds with k=None no point is
-# unlisted (a noisy hemisphere's few are at 0.5-0.9), and the largest ratio of any point was
-# 2.7 (100k i.i.d. sphere points); one point 0.1-1 off a unit sphere of 3000 points (1.5-14)
-# added 0.2-3% to its area.
+# Outliers (see _isolated): points beyond a gap wider than this many times the median spacing
+# of their 6 nearest points, and listed by no other ring. On clean clouds with k=None no point
+# is unlisted (a noisy hemisphere's few are within 0.5-0.9 of it), and the largest ratio of
+# any point's nearest distance was 2.6 (100k i.i.d. sphere points); single points 0.1-1 off a
+# unit sphere of 3000 points (1.75-17) added 0.2-3% to its area, a pair 0.3 off 1.1%, 15
+# points 0.5 off 26%.
 _ISOLATED = 2.0
+_ISOLATED_GROUP = 8  # outliers are looked for in groups of up to this many points
 _ONE_KEY = 2**21  # below this many points one integer key orders triples (n**3 < 2**63)
 
 
@@ -2124,15 +2126,48 @@ def _caller_order(order, inv, verts, count, flip, mask, pattern):
     return out
 
 
-def _isolated(dist, idx, spacing, nmask, twin, in_ring) -> np.ndarray:
-    """Points whose nearest neighbour is more than ``_ISOLATED`` times that neighbour's
-    ``spacing`` away and that no other ring lists (by the pattern of :func:`_pattern`):
-    outliers, off the surface. Their own rings tie them to it with long triangles that no
-    other ring shares."""
-    far = np.flatnonzero(dist[:, 1] > _ISOLATED * _rows(spacing, idx[:, 1]))
-    listed = (in_ring.reshape(-1)[_rows(twin, far)] & _rows(nmask, far)).any(axis=1)
-    out = np.zeros(dist.shape[0], bool)
-    out[far[~listed]] = True
+def _median6(a: np.ndarray) -> np.ndarray:
+    """The median of each column of ``a`` ``(6, M)``, by a sorting network (5x faster than
+    ``np.partition`` along the short axis)."""
+    a = list(a)
+    for i, j in ((1, 2), (0, 2), (0, 1), (4, 5), (3, 5), (3, 4), (0, 3), (1, 4), (2, 5), (2, 4)):
+        a[i], a[j] = np.minimum(a[i], a[j]), np.maximum(a[i], a[j])
+    # Sorted but for the network's last exchanges, (1, 3) and (2, 3): the middle two are
+    # a[2] and the larger of a[1] and a[3].
+    return 0.5 * (np.maximum(a[1], a[3]) + a[2])
+
+
+def _isolated(dist, idx, spacing, neighbors, nmask, twin, in_ring) -> np.ndarray:
+    """Outliers, off the surface: the points beyond a gap, whose rings no ring outside them
+    lists (by the pattern of :func:`_pattern`); their rings tie them to the surface with long
+    triangles that no other ring shares.
+
+    A point is beyond a gap when, for some ``m <= _ISOLATED_GROUP`` (a minority of the
+    cloud), its ``m``-th nearest point lies more than twice as far as the one before and more
+    than ``_ISOLATED`` times the median ``spacing`` of its 6 nearest points: a single
+    outlier (``m = 1``), or one of a small group. Of those, the points whose rings are listed
+    only by each other's are kept, by rounds that drop the points another ring lists (a few
+    outliers far apart list one another and nobody else)."""
+    n_pts = dist.shape[0]
+    m_max = min(_ISOLATED_GROUP, dist.shape[1] - 1, (n_pts - 1) // 2)
+    # Neighbour-major copies: the tests then run along contiguous rows (half the time).
+    near = np.ascontiguousarray(dist[:, : m_max + 1].T)
+    # The median spacing of the 6 nearest: a few outliers near one another do not raise it.
+    ref = _ISOLATED * _median6(spacing.take(np.ascontiguousarray(idx[:, 1:7].T)))
+    beyond = near[1:]
+    gap = ((beyond > ref) & (beyond > 2.0 * near[:-1])).any(axis=0)
+    out = np.zeros(n_pts, bool)
+    rows = np.flatnonzero(gap)
+    # Who lists each of them: the neighbours whose rings list it (the twin entries).
+    listed = in_ring.reshape(-1)[_rows(twin, rows)] & _rows(nmask, rows)
+    listers = np.where(listed, _rows(neighbors, rows), -1)
+    out[rows] = True
+    while rows.size:
+        alone = ((listers < 0) | out[np.maximum(listers, 0)]).all(axis=1)
+        if alone.all():
+            break
+        out[rows[~alone]] = False
+        rows, listers = rows[alone], listers[alone]
     return out
 
 
@@ -2180,12 +2215,13 @@ def build_rings(
             rounds). Measured on cheburashka: eigenvalues 1..30 within 2.8% of FEM on its mesh
             instead of 5.2%; the spurious low mode of two unit spheres 0.1 apart 0.048 instead
             of 0.115. ``False`` skips it.
-        allow_isolated: with ``k=None``, points that no other point's ring lists and whose
-            nearest neighbour is more than twice that neighbour's spacing away (outliers off
-            the surface) are refused; ``True`` keeps them, tied to the surface by long
-            triangles of their own ring (one point 0.3 off a unit sphere of 3000 points adds
-            1.0% to its area, one 0.5 inside it 1.5%). With a fixed ``k`` they are not
-            looked for: small fixed K leaves ordinary points unlisted too.
+        allow_isolated: with ``k=None``, outliers are refused: points alone or in groups of
+            up to 8, beyond a gap of more than twice the median spacing of their 6 nearest
+            points, that no ring but each other's lists. ``True`` keeps them, tied to the rest
+            by long triangles of their own rings (one point 0.3 off a unit sphere of 3000
+            points adds 1.0% to its area, one 0.5 inside it 1.5%, 15 points 0.5 off it 26%).
+            With a fixed ``k`` or a ``k_max`` below 12 they are not looked for: so few
+            neighbours leave ordinary points unlisted too.
         verbose: print the progress of the adaptive rounds to stderr.
 
     Returns:
@@ -2386,17 +2422,17 @@ def build_rings(
             verts, tris, mask, normal, flip, conflict, voted, pattern, _ = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
     *pattern, n_components = pattern()
-    if k is None and not allow_isolated:
-        isolated = _isolated(dist, idx, spacing, *pattern[1:4])[inv]
+    if k is None and k_max >= _K_START and not allow_isolated:
+        isolated = _isolated(dist, idx, spacing, *pattern[:4])[inv]
         if isolated.any():
             rows = np.flatnonzero(isolated)
             err = ValueError(
                 f"points has {rows.size} isolated point(s) (rows "
-                f"{_validate._first_bad(isolated, 10)}): no other point's ring lists them, "
-                f"and each lies more than {_ISOLATED:g} times its nearest neighbour's "
-                "spacing from it, so they sample no surface (outliers) and their rings would "
-                "tie them to it with long triangles; remove them, e.g. points = "
-                "np.delete(points, err.rows, axis=0) with err the caught ValueError, or pass "
+                f"{_validate._first_bad(isolated, 10)}): alone or in groups of up to "
+                f"{_ISOLATED_GROUP}, beyond a gap of more than {_ISOLATED:g} times the spacing "
+                "around them, and in no ring but each other's, so their rings would tie them "
+                "to the rest with long triangles (outliers); remove them (the error's rows "
+                "attribute lists them: points = np.delete(points, err.rows, axis=0)), or pass "
                 "allow_isolated=True (on the command line --allow-isolated) to keep them"
             )
             err.rows = rows

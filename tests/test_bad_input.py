@@ -150,13 +150,30 @@ def test_duplicate_points_rejected(cloud):
         lmm.build_rings(points)
 
 
+def _scattered(n, radius, seed):
+    d = np.random.default_rng(seed).normal(size=(n, 3))
+    return radius * d / np.linalg.norm(d, axis=1, keepdims=True)
+
+
 @pytest.mark.parametrize(
-    "outliers", [[[0.0, 0.0, 1.3]], [[0.0, 0.0, 0.5]], [[0.0, 0.0, 10.0], [0.2, 0.1, 0.0]]]
+    "outliers",
+    [
+        [[0.0, 0.0, 1.3]],
+        [[0.0, 0.0, 0.5]],
+        [[0.0, 0.0, 10.0], [0.2, 0.1, 0.0]],
+        [[0.0, 0.0, 1.3], [0.03, 0.0, 1.3]],  # a pair: each the other's nearest point
+        np.array([0.0, 0.0, 1.5]) + 0.02 * np.random.default_rng(5).normal(size=(5, 3)),
+        _scattered(15, 1.5, seed=1),  # a few of them list one another
+    ],
+    ids=["outside", "inside", "far", "pair", "cluster", "scattered"],
 )
 def test_isolated_points_refused(outliers):
-    """Outliers off a closed surface, outside, inside and far off: each was stitched to the
-    sphere by a ring of long triangles that no other ring shares, adding 1.0%, 1.5% and 23%
-    to its area with nothing flagged. They are now refused, and the error lists them."""
+    """Outliers off a closed surface, outside, inside and far off, a pair, a cluster of 5 and
+    15 scattered 0.5 off: their rings of long triangles, which no ring of the surface shares,
+    had added 1.0%, 1.5%, 23%, 1.1%, 1.5% and 26% to the sphere's area with nothing flagged.
+    They are now refused, all at once, and the error lists them. (At first only points whose
+    nearest point was far were refused: the pair, the cluster and 7 of the 15, which list one
+    another, were kept.)"""
     sphere = lmm.random_sphere(3000, seed=10)
     points = np.insert(sphere, [1500], outliers, axis=0)
     rows = np.arange(1500, 1500 + len(outliers))
@@ -166,6 +183,8 @@ def test_isolated_points_refused(outliers):
     # Kept on request, and then as before: their triangles add area.
     kept = lmm.build_rings(points, allow_isolated=True)
     assert float(lmm.area(points, kept)) > 1.009 * float(lmm.area(sphere, lmm.build_rings(sphere)))
+    # Not looked for where so few neighbours leave ordinary points unlisted too.
+    assert lmm.build_rings(points, k_max=8).n_points == len(points)
     cleaned = np.delete(points, err.value.rows, axis=0)
     assert np.array_equal(cleaned, sphere)
 

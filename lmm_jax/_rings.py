@@ -2422,6 +2422,7 @@ def build_rings(
             verts, tris, mask, normal, flip, conflict, voted, pattern, _ = again
     _, count, is_open, tie, certified, on_normal, k_used = ring
     *pattern, n_components = pattern()
+    # k_max >= 12 also means 13 points or more: the 7 columns of ``dist`` that _isolated reads.
     if k is None and k_max >= _K_START and not allow_isolated:
         isolated = _isolated(dist, idx, spacing, *pattern[:4])[inv]
         if isolated.any():

@@ -608,9 +608,9 @@ def _parser() -> argparse.ArgumentParser:
     group.add_argument(
         "--allow-isolated",
         action="store_true",
-        help="keep points that no other ring lists and that lie more than twice their nearest "
-        "neighbour's spacing from it (outliers, refused by default; see "
-        "build_rings(allow_isolated=...))",
+        help="keep outliers, refused by default: points alone or in groups of up to 8, beyond "
+        "a gap of more than twice the spacing around them, that no ring but each other's "
+        "lists (see build_rings(allow_isolated=...))",
     )
     group.add_argument(
         "--x64",

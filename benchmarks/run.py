@@ -803,7 +803,7 @@ def worker(kind: str, points_file: str, repeat: int) -> dict:
 
 
 def run_worker(
-    kind: str, points_file: str, repeat: int, timeout: float, *, script=None, extra=()
+    kind: str, points_file: str, repeat: int, timeout: float, *, script=None, extra=(), env=None
 ) -> dict:
     """Run :func:`worker` in a fresh process and return its JSON.
 
@@ -811,7 +811,8 @@ def run_worker(
     that then execs Python starts with this process's peak RSS as its own. So the worker is
     started by ``/bin/sh``, which forks a fresh child for it (``cmd; exit $?`` keeps dash and
     bash from exec'ing the command in place), and its ``ru_maxrss`` counts only itself.
-    ``script`` and ``extra`` let another benchmark script reuse this for its own workers.
+    ``script`` and ``extra`` let another benchmark script reuse this for its own workers;
+    ``env`` is added to its environment.
     """
     cmd = [sys.executable, str(Path(script or __file__).resolve()), "--worker", kind]
     cmd += ["--points", points_file, "--repeat", str(repeat), *extra]
@@ -819,7 +820,12 @@ def run_worker(
     t0 = time.perf_counter()
     try:
         proc = subprocess.run(
-            ["/bin/sh", "-c", line], capture_output=True, text=True, timeout=timeout, cwd=REPO
+            ["/bin/sh", "-c", line],
+            capture_output=True,
+            text=True,
+            timeout=timeout,
+            cwd=REPO,
+            env={**os.environ, **(env or {})},
         )
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}
@@ -855,6 +861,14 @@ def section_speed(quick: bool) -> dict:
             raw.append({"n": n, "ours": mine, "rl": theirs, "pairs": pairs})
             if n == sizes[0]:
                 raw[-1]["kernels"] = run_worker("kernels", f, repeat=1, timeout=timeout)
+                # Again with JAX's persistent compilation cache, filled by a run before.
+                cache = {
+                    "JAX_COMPILATION_CACHE_DIR": os.path.join(tmp, "xla"),
+                    "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
+                }
+                run_worker("kernels", f, repeat=1, timeout=timeout, env=cache)
+                cached = run_worker("kernels", f, repeat=1, timeout=timeout, env=cache)
+                raw[-1]["kernels_cached"] = cached
             print(f"  speed n={n}: ours {mine}, rl {theirs}", file=sys.stderr)
 
     t = call_s
@@ -985,6 +999,7 @@ def section_speed(quick: bool) -> dict:
         ),
     ]
     kern = raw[0].get("kernels", {})
+    cached = {c["kernel"]: c["cold_s"] for c in raw[0].get("kernels_cached", {}).get("calls", [])}
     if kern.get("calls"):
         text += [
             "",
@@ -994,12 +1009,20 @@ def section_speed(quick: bool) -> dict:
             "jitted gradient of `mass_matrix(p, rings).sum()`, with the rings as an argument "
             "of the jitted function or closed over (constants of its program; the kernels' "
             "optimization barrier keeps XLA from folding them). Closed over, the warm call can "
-            "be shorter: XLA computes what depends on the rings alone at compile time.",
+            "be shorter: XLA computes what depends on the rings alone at compile time. "
+            "Cold, cache filled: the first call in a third subprocess, with JAX's persistent "
+            "compilation cache (`JAX_COMPILATION_CACHE_DIR`, "
+            "`JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0`) filled by a second one before.",
             "",
             md_table(
-                ["kernel", "cold (s)", "warm (s)"],
+                ["kernel", "cold (s)", "cold, cache filled (s)", "warm (s)"],
                 [
-                    [f"`{c['kernel']}`", f"{c['cold_s']:.3f}", f"{c['warm_s']:.3f}"]
+                    [
+                        f"`{c['kernel']}`",
+                        f"{c['cold_s']:.3f}",
+                        "-" if c["kernel"] not in cached else f"{cached[c['kernel']]:.3f}",
+                        f"{c['warm_s']:.3f}",
+                    ]
                     for c in kern["calls"]
                 ],
             ),

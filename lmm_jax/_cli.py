@@ -27,6 +27,7 @@ if TYPE_CHECKING:  # only for annotations: importing lmm_jax (and JAX) is slow, 
     from ._rings import Rings
 
 _LABEL = 16  # width of the label column of the printed reports
+_CACHE_BYTES = 256 * 2**20  # size of the compilation cache folder that starts a trim (--cache)
 
 
 # --------------------------------------------------------------------------------------------
@@ -619,6 +620,14 @@ def _parser() -> argparse.ArgumentParser:
         help="compute in float64 (the accuracy the tests and README claim); --no-x64 computes "
         "in float32",
     )
+    group.add_argument(
+        "--cache",
+        action=argparse.BooleanOptionalAction,
+        default=True,
+        help="keep the compiled JAX kernels on disk, in $XDG_CACHE_HOME/lmm-jax/xla (default "
+        "~/.cache/lmm-jax/xla; JAX's own JAX_COMPILATION_CACHE_DIR takes precedence), so that "
+        "later runs skip their compilation; --no-cache compiles afresh and writes nothing",
+    )
     group.add_argument("-q", "--quiet", action="store_true", help="no progress lines on stderr")
 
     from_file = argparse.ArgumentParser(add_help=False)
@@ -778,11 +787,47 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: list[str] | None = None) -> int:
+def _use_compilation_cache(jax) -> None:
+    """Turn on JAX's persistent compilation cache for this process, unless the user set one.
+
+    Every run of the command is a new process that would compile the same kernels again: the
+    demo took 5.9-8.7 s, and 3.0-3.3 s with the cache filled by an earlier run. Once a process
+    has compiled anything, JAX keeps its first cache setting, so this is done only for a
+    process of the command's own (:func:`console`), never for a caller's.
+    """
+    if jax.config.jax_compilation_cache_dir is not None:  # e.g. JAX_COMPILATION_CACHE_DIR
+        return
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    folder = Path(base, "lmm-jax", "xla")
+    _trim_cache(folder, _CACHE_BYTES)
+    jax.config.update("jax_compilation_cache_dir", str(folder))
+    # The kernels compile in 0.01-1 s each, below JAX's default threshold of 1 s.
+    jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
+
+
+def _trim_cache(folder: Path, limit: int) -> None:
+    """Delete the oldest files of ``folder`` until it holds at most half of ``limit`` bytes,
+    if it holds more. (JAX's own size limit needs the ``filelock`` package, not a dependency;
+    each cloud size adds about 10 kB per kernel, 0.3 MB for the demo.)"""
+    with contextlib.suppress(OSError):  # no folder yet, or not readable: JAX reports that
+        stats = {f: f.stat() for f in folder.iterdir() if f.is_file()}
+        total = sum(st.st_size for st in stats.values())
+        if total <= limit:
+            return
+        for f in sorted(stats, key=lambda f: stats[f].st_mtime):
+            if total <= limit // 2:
+                break
+            f.unlink(missing_ok=True)
+            total -= stats[f].st_size
+
+
+def main(argv: list[str] | None = None, *, compilation_cache: bool = False) -> int:
     """Run the command line ``lmm-jax ARGS`` (``argv`` defaults to ``sys.argv[1:]``).
 
     Returns the exit status instead of exiting, so that it can be called in-process; the
-    float64 setting of JAX is restored on return.
+    float64 setting of JAX is restored on return. ``compilation_cache`` turns on JAX's
+    persistent compilation cache (``--cache``, on by default) for the rest of the process:
+    the console script does it, an in-process call leaves JAX's settings alone.
     """
     parser = _parser()
     try:
@@ -793,6 +838,8 @@ def main(argv: list[str] | None = None) -> int:
     # JAX is imported only now, so that --help and option errors are immediate.
     import jax
 
+    if compilation_cache and args.cache:
+        _use_compilation_cache(jax)
     progress = _Progress(args.quiet)
     previous_x64 = bool(jax.config.jax_enable_x64)
     jax.config.update("jax_enable_x64", args.x64)
@@ -829,5 +876,11 @@ def main(argv: list[str] | None = None) -> int:
         jax.config.update("jax_enable_x64", previous_x64)
 
 
+def console() -> int:
+    """The ``lmm-jax`` console script (and ``python -m lmm_jax._cli``): :func:`main` in a
+    process of its own, with the persistent compilation cache unless ``--no-cache``."""
+    return main(compilation_cache=True)
+
+
 if __name__ == "__main__":  # pragma: no cover
-    sys.exit(main())
+    sys.exit(console())

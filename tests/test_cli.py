@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import functools
+import os
 import re
 import subprocess
 import sys
@@ -15,7 +16,7 @@ import numpy as np
 import pytest
 
 import lmm_jax as lmm
-from lmm_jax._cli import main
+from lmm_jax._cli import _trim_cache, main
 from lmm_jax._io import read_cloud, read_points
 
 PNG = b"\x89PNG\r\n\x1a\n"
@@ -446,7 +447,7 @@ def test_help_explains_every_option(capsys):
     assert main(["spectrum", "--help"]) == 0
     text = capsys.readouterr().out
     options = "--count --out --plot --neighbors --gap-pass --no-gap-pass --x64 --no-x64 --quiet"
-    options += " --columns --mass --allow-isolated"
+    options += " --columns --mass --allow-isolated --cache --no-cache"
     for option in options.split() + ["--symmetrize", "--method", ".ply", "lmm-jax[io]"]:
         assert option in text, option
     assert main(["distance", "--help"]) == 0
@@ -457,6 +458,50 @@ def test_help_explains_every_option(capsys):
     words = " ".join(text.split())
     assert all(f"{method} (" in words for method in lmm.DISTANCE_METHODS)
     assert "parallel (the default" in words
+
+
+def console(*args, env: dict) -> subprocess.CompletedProcess:
+    """``lmm-jax ARGS`` as the console script runs it, in a process of its own, with ``env``
+    added to the environment (and no JAX cache folder of the caller's)."""
+    environ = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    return subprocess.run(
+        [sys.executable, "-m", "lmm_jax._cli", *map(str, args)],
+        env={**environ, **env},
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+
+
+def test_console_keeps_compiled_kernels(npy, tmp_path):
+    folder = tmp_path / "home" / "lmm-jax" / "xla"
+    first = console("info", npy, "-q", env={"XDG_CACHE_HOME": str(tmp_path / "home")})
+    assert first.returncode == 0 and first.stderr == "", first.stderr
+    written = sorted(folder.iterdir())
+    assert written, "nothing cached"
+    # A second run finds every kernel there: the same output, no new entry.
+    again = console("info", npy, "-q", env={"XDG_CACHE_HOME": str(tmp_path / "home")})
+    assert again.returncode == 0 and again.stdout == first.stdout
+    assert sorted(folder.iterdir()) == written
+    # --no-cache writes nothing; JAX's own setting takes precedence over ours.
+    off = console("info", npy, "-q", "--no-cache", env={"XDG_CACHE_HOME": str(tmp_path / "off")})
+    assert off.returncode == 0 and off.stdout == first.stdout and not (tmp_path / "off").exists()
+    own = {"XDG_CACHE_HOME": str(tmp_path / "x"), "JAX_COMPILATION_CACHE_DIR": str(tmp_path / "j")}
+    own["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"] = "0"  # JAX's default, 1 s, keeps none
+    assert console("info", npy, "-q", env=own).returncode == 0
+    assert any((tmp_path / "j").iterdir()) and not (tmp_path / "x").exists()
+
+
+def test_cache_folder_is_trimmed_oldest_first(tmp_path):
+    for i in range(10):
+        f = tmp_path / f"entry{i}"
+        f.write_bytes(b"x" * 100)
+        os.utime(f, (1000 + i, 1000 + i))
+    _trim_cache(tmp_path, 1000)  # at the limit: kept
+    assert len(list(tmp_path.iterdir())) == 10
+    _trim_cache(tmp_path, 900)  # over it: the oldest go, down to half the limit
+    assert sorted(f.name for f in tmp_path.iterdir()) == [f"entry{i}" for i in range(6, 10)]
+    _trim_cache(tmp_path / "missing", 0)  # no folder yet: nothing to do
 
 
 # --------------------------------------------------------------------------------------------
@@ -696,7 +741,7 @@ def test_demo_with_open_rings(capsys):
 def test_closed_stdout_ends_quietly(npy):
     """``lmm-jax info FILE | head -1``: the reader goes away; no error, no traceback."""
     proc = subprocess.Popen(
-        [sys.executable, "-m", "lmm_jax._cli", "info", str(npy), "-q"],
+        [sys.executable, "-m", "lmm_jax._cli", "info", str(npy), "-q", "--no-cache"],
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
     )

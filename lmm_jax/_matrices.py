@@ -18,7 +18,7 @@ from jax.experimental import sparse as jsparse
 
 from . import _validate
 from ._geometry import _parts
-from ._rings import Rings, unfolded
+from ._rings import Rings, fields_repr, unfolded
 
 __all__ = ["RingMatrix", "mass_matrix", "stiffness_matrix"]
 
@@ -39,6 +39,8 @@ class RingMatrix:
     diagonal: jax.Array
     offdiag: jax.Array | None
     columns: jax.Array
+
+    __repr__ = fields_repr
 
     @property
     def shape(self) -> tuple[int, int]:

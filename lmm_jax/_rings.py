@@ -198,6 +198,20 @@ def _rotation(axis, degrees):
 _RAY_FRAMES = (np.eye(3), _rotation((1, 1, 1), 60), _rotation((1, -1, 0), 60))
 
 
+def fields_repr(obj) -> str:
+    """``Name(field=..., ...)`` of a dataclass of arrays, each array as its dtype and shape
+    (``int32[4002,7,3]``), as equinox prints modules: the default repr printed every entry,
+    pages of numbers in a notebook cell."""
+
+    def one(value) -> str:
+        if hasattr(value, "shape") and hasattr(value, "dtype"):  # also tracers
+            return f"{value.dtype}[{','.join(map(str, value.shape))}]"
+        return repr(value)
+
+    fields = (f"{f.name}={one(getattr(obj, f.name))}" for f in dataclasses.fields(obj))
+    return f"{type(obj).__name__}({', '.join(fields)})"
+
+
 @dataclasses.dataclass(frozen=True)
 class Rings:
     """First rings of a point cloud: fixed-width padded connectivity (a JAX pytree).
@@ -252,6 +266,8 @@ class Rings:
     dim: int = dataclasses.field(metadata=dict(static=True))
     n_boundary: int = dataclasses.field(metadata=dict(static=True))
     n_components: int = dataclasses.field(metadata=dict(static=True))
+
+    __repr__ = fields_repr
 
     @property
     def closed(self) -> bool:

@@ -409,6 +409,23 @@ def test_rings_is_a_pytree(ico10):
     assert float(jax.jit(lmm.area)(points, again)) == pytest.approx(float(lmm.area(points, rings)))
 
 
+def test_repr_shows_shapes_not_entries(ico10):
+    points, rings = ico10
+    t = rings.triangles.shape[1]
+    text = repr(rings)
+    assert text.startswith("Rings(triangles=int32[1002,") and "Array" not in text
+    assert f"triangle_mask=bool[1002,{t}]" in text and "n_points=1002, dim=3" in text
+    assert len(text) < 600
+    mass = lmm.mass_matrix(points, rings, lumped=True)
+    j = rings.neighbors.shape[1]
+    assert (
+        repr(mass) == f"RingMatrix(diagonal=float64[1002], offdiag=None, columns=int32[1002,{j}])"
+    )
+    seen = []  # traced (under jit) the arrays are tracers, with a shape and dtype all the same
+    jax.jit(lambda r: seen.append(repr(r)) or r.k.sum())(rings)
+    assert seen == [text]
+
+
 def test_non_orientable_surface_is_flagged():
     """A Mobius strip has no consistent orientation: some rings must report the conflict."""
     rng = np.random.default_rng(0)

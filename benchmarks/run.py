@@ -66,6 +66,7 @@ SPEED_SIZES = (100_000, 1_000_000)
 # speed drifts: robust_laplacian alone took 5.2-12.4 s at 100k over ten runs, so one pair's
 # ratio moves with it; the tables show the pair with the median first-call ratio.
 SPEED_PAIRS = 3
+CACHE_VAR = "JAX_COMPILATION_CACHE_DIR"  # JAX's persistent compilation cache folder
 SHAPES = ("spot", "cheburashka")
 SHAPE_REPEATS = 3  # timed calls per library and shape of section 4
 
@@ -812,7 +813,8 @@ def run_worker(
     started by ``/bin/sh``, which forks a fresh child for it (``cmd; exit $?`` keeps dash and
     bash from exec'ing the command in place), and its ``ru_maxrss`` counts only itself.
     ``script`` and ``extra`` let another benchmark script reuse this for its own workers;
-    ``env`` is added to its environment.
+    ``env`` is added to its environment, from which a compilation cache folder of the caller's
+    (``JAX_COMPILATION_CACHE_DIR``) is removed: first calls compile.
     """
     cmd = [sys.executable, str(Path(script or __file__).resolve()), "--worker", kind]
     cmd += ["--points", points_file, "--repeat", str(repeat), *extra]
@@ -825,7 +827,7 @@ def run_worker(
             text=True,
             timeout=timeout,
             cwd=REPO,
-            env={**os.environ, **(env or {})},
+            env={**{k: v for k, v in os.environ.items() if k != CACHE_VAR}, **(env or {})},
         )
     except subprocess.TimeoutExpired:
         return {"error": f"timed out after {timeout:.0f} s"}
@@ -863,7 +865,7 @@ def section_speed(quick: bool) -> dict:
                 raw[-1]["kernels"] = run_worker("kernels", f, repeat=1, timeout=timeout)
                 # Again with JAX's persistent compilation cache, filled by a run before.
                 cache = {
-                    "JAX_COMPILATION_CACHE_DIR": os.path.join(tmp, "xla"),
+                    CACHE_VAR: os.path.join(tmp, "xla"),
                     "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS": "0",
                 }
                 run_worker("kernels", f, repeat=1, timeout=timeout, env=cache)

@@ -99,12 +99,36 @@ class _Parts(NamedTuple):
         return dot * self.inv_root
 
 
+def ring_fan(rings: Rings) -> jax.Array:
+    """``(N, T + 1)`` int32: each ring's vertices in order, so that the ring triangle ``s`` of
+    row ``i`` is ``(i, fan[i, s], fan[i, s + 1])`` wherever it is real (a row's triangles are a
+    fan, see :class:`Rings`); ``i`` beyond the last real one's ``k``."""
+    tri, mask = rings.triangles, rings.triangle_mask
+    own = tri[:, :1, 0]
+    last = jnp.pad(mask, ((0, 0), (0, 1)))  # real triangles take their j, the next slot a k
+    return jnp.where(
+        last, jnp.concatenate([tri[..., 1], own], 1), jnp.concatenate([own, tri[..., 2]], 1)
+    )
+
+
+def along_rings(x: jax.Array, fan: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """``x_j - x_i`` and ``x_k - x_i`` over the ring triangles ``(i, j, k)``, ``(N, T, ...)``
+    for ``x`` ``(N, ...)`` and ``fan`` from :func:`ring_fan`.
+
+    One gather along the fan serves both: against one for ``j`` and one for ``k``, the area at
+    100k points took 13-19 ms instead of 20-28 ms and its gradient 200-223 ms instead of
+    327-332 ms (the transpose of a gather is a scatter, slow on the CPU), with the same bits.
+    Padded slots are not all zero: the first after a row's real triangles holds its last edge,
+    so every kernel masks them (``_Parts.valid``).
+    """
+    along = x[fan] - x[:, None]
+    return along[:, :-1], along[:, 1:]
+
+
 def _parts(points: jax.Array, rings: Rings) -> _Parts:
     # Corner 0 of every triangle, padding included, is the row's own point: no gather.
-    cols = [points[:, d] for d in range(points.shape[1])]
-    j, k = rings.triangles[..., 1], rings.triangles[..., 2]
-    e1 = tuple(c[j] - c[:, None] for c in cols)
-    e2 = tuple(c[k] - c[:, None] for c in cols)
+    fan = ring_fan(rings)
+    e1, e2 = zip(*(along_rings(points[:, d], fan) for d in range(points.shape[1])), strict=True)
     if points.dtype == jnp.float64:
         # Its range holds any realistic cloud (edges within 1e-75 .. 1e75); the scaling
         # cost the mass matrix's first call at 100k points 0.1-0.3 s of compilation.
@@ -167,9 +191,12 @@ def _geometry(points: jax.Array, rings: Rings) -> TriangleGeometry:
     grad_j = [(ginv[0] * a + ginv[1] * b) * inv for a, b in u]
     grad_k = [(ginv[1] * a + ginv[2] * b) * inv for a, b in u]
     grad_i = [-(a + b) for a, b in zip(grad_j, grad_k, strict=True)]
+    padded = ~rings.triangle_mask[..., None]  # zero, as for a triangle (i, i, i)
     return TriangleGeometry(
-        edges=jnp.stack([jnp.stack(q.e1, -1), jnp.stack(q.e2, -1)], axis=2),
-        metric=jnp.stack([q.g11, q.g12, q.g22], axis=-1) * (q.scale * q.scale),
+        edges=jnp.where(
+            padded[..., None], 0.0, jnp.stack([jnp.stack(q.e1, -1), jnp.stack(q.e2, -1)], axis=2)
+        ),
+        metric=jnp.where(padded, 0.0, jnp.stack([q.g11, q.g12, q.g22], axis=-1)) * q.scale**2,
         inverse_metric=jnp.stack(ginv, axis=-1) * (inv * inv),
         area=q.area,
         cot=jnp.stack([q.cot(c) for c in range(3)], axis=-1),

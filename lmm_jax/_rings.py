@@ -223,8 +223,10 @@ class Rings:
     Attributes:
         triangles: ``(N, T, 3)`` ring triangles ``(i, j, k)`` of point ``i``, counter-clockwise
             in the oriented tangent frame, consistently across the cloud (outward on a closed
-            surface in R^3; on an open one, positive signed volume about its centroid). Padding
-            is ``(i, i, i)``.
+            surface in R^3; on an open one, positive signed volume about its centroid). A row's
+            real triangles come first and form a fan: each one's ``k`` is the next one's ``j``
+            (the ring's vertices in order, the kernels' single gather). Padding is
+            ``(i, i, i)``.
         triangle_mask: ``(N, T)`` bool, true for real triangles.
         triangle_slots: ``(N, T, 2)`` the slots of ``j`` and ``k`` in ``neighbors[i]``.
         neighbors: ``(N, J)`` the union pattern: ``j`` with ``j`` in ring(i) or ``i`` in

@@ -49,6 +49,40 @@ def test_pattern_twins_and_slots(request, name):
     )
 
 
+def _noisy_hemisphere():
+    points = lmm.random_hemisphere(2000, seed=5)
+    return points * (1 + 0.01 * np.random.default_rng(5).standard_normal((len(points), 1)))
+
+
+# Clouds whose rings take the repairs: open, in R^4, noisy, across a gap, a real shape.
+CLOUDS_WITH_REPAIRS = {
+    "hemisphere": lambda: lmm.random_hemisphere(2000, seed=1),
+    "flat torus R^4": lambda: lmm.flat_torus(16),
+    "noisy hemisphere": _noisy_hemisphere,
+    "touching spheres": lambda: _sphere_pair(0.02)[0],
+    "spot": lmm.spot,
+}
+
+
+@pytest.mark.parametrize("name", list(CLOUDS_WITH_REPAIRS))
+def test_each_rows_triangles_are_a_fan(name):
+    """The kernels gather each ring's vertices once (``ring_fan``): that needs the real
+    triangles of a row first, each one's k the next one's j, after every repair."""
+    from lmm_jax._geometry import ring_fan
+
+    rings = lmm.build_rings(CLOUDS_WITH_REPAIRS[name](), allow_isolated=True)
+    tris, mask = _ring_lists(rings)
+    count = mask.sum(axis=1)
+    assert np.array_equal(mask, np.arange(mask.shape[1]) < count[:, None])
+    both = mask[:, :-1] & mask[:, 1:]
+    assert np.all(tris[:, :-1, 2][both] == tris[:, 1:, 1][both])
+    fan = np.asarray(ring_fan(rings))
+    assert np.all(fan[:, :-1][mask] == tris[:, :, 1][mask])
+    assert np.all(fan[:, 1:][mask] == tris[:, :, 2][mask])
+    padded = np.arange(fan.shape[1]) > count[:, None]
+    assert np.all(fan[padded] == np.broadcast_to(np.arange(len(fan))[:, None], fan.shape)[padded])
+
+
 def test_closed_rings_are_cycles_and_consistently_oriented(ico10):
     points, rings = ico10
     tris, mask = _ring_lists(rings)

@@ -487,7 +487,7 @@ def distance(
     """
     if method not in DISTANCE_METHODS:
         raise ValueError(f"method must be one of {DISTANCE_METHODS}, got {method!r}")
-    if scheme not in _SCHEMES:
+    if not isinstance(scheme, str) or scheme not in _SCHEMES:  # a list is unhashable
         raise ValueError(f"scheme must be one of {tuple(_SCHEMES)}, got {scheme!r}")
     points = _validate.kernel_points(points, rings)
     marked, targets = _sources(sources, points, rings)

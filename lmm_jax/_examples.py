@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from ._validate import integer
+
 __all__ = [
     "icosphere",
     "random_sphere",
@@ -82,13 +84,19 @@ def icosphere(nu: int, *, return_faces: bool = False):
     return points, faces
 
 
+# Sizes of the example clouds: a surface needs 4 points; the bounds above keep a typo (an
+# extra zero or three) from asking for terabytes.
+_MIN_POINTS, _MAX_POINTS, _MAX_GRID = 4, 10**9, 10**5
+
+
 def _rng(seed) -> np.random.Generator:
     return np.random.default_rng(seed)
 
 
 def random_sphere(n: int, *, seed: int | None = 0) -> np.ndarray:
-    """``n`` i.i.d. uniform random points on the unit sphere in R^3, float64 ``(n, 3)``."""
-    x = _rng(seed).standard_normal((n, 3))
+    """``n >= 4`` i.i.d. uniform random points on the unit sphere in R^3, float64
+    ``(n, 3)``."""
+    x = _rng(seed).standard_normal((integer("n", n, _MIN_POINTS, _MAX_POINTS), 3))
     return x / np.linalg.norm(x, axis=1, keepdims=True)
 
 
@@ -102,7 +110,7 @@ def random_hemisphere(n: int, n_rim: int | None = None, *, seed: int | None = 0)
     """
     x = random_sphere(n, seed=seed)
     x[:, 2] = np.abs(x[:, 2])  # a reflection: still uniform on the upper half
-    m = int(round(2 * np.sqrt(n))) if n_rim is None else n_rim
+    m = int(round(2 * np.sqrt(n))) if n_rim is None else integer("n_rim", n_rim, 0, _MAX_POINTS)
     a = 2 * np.pi * np.arange(m) / m
     return np.concatenate([x, np.stack([np.cos(a), np.sin(a), np.zeros(m)], axis=1)])
 
@@ -110,12 +118,16 @@ def random_hemisphere(n: int, n_rim: int | None = None, *, seed: int | None = 0)
 def random_ellipsoid(n: int, axes=(1.0, 0.8, 0.6), *, seed: int | None = 0) -> np.ndarray:
     """``n`` random points on the ellipsoid with semi-axes ``axes`` (the sphere's uniform
     points, stretched; not uniform on the ellipsoid), float64 ``(n, 3)``."""
-    return random_sphere(n, seed=seed) * np.asarray(axes, dtype=np.float64)
+    axes = np.asarray(axes, dtype=np.float64)
+    if axes.shape != (3,) or not (np.isfinite(axes).all() and (axes > 0).all()):
+        raise ValueError(f"axes must be three positive finite semi-axes, got {axes.tolist()}")
+    return random_sphere(n, seed=seed) * axes
 
 
 def flat_torus(m: int) -> np.ndarray:
     """The flat torus ``(cos u, sin u, cos v, sin v)`` in R^4 on an ``m x m`` grid of
-    ``(u, v)``; float64 ``(m**2, 4)``; area ``4 pi^2``, intrinsically flat."""
+    ``(u, v)``, ``m >= 3``; float64 ``(m**2, 4)``; area ``4 pi^2``, intrinsically flat."""
+    m = integer("m", m, 3, _MAX_GRID)
     t = 2 * np.pi * np.arange(m) / m
     u, v = (a.reshape(-1) for a in np.meshgrid(t, t, indexing="ij"))
     return np.stack([np.cos(u), np.sin(u), np.cos(v), np.sin(v)], axis=1)
@@ -123,7 +135,9 @@ def flat_torus(m: int) -> np.ndarray:
 
 def planar_grid(m: int, dim: int = 3) -> np.ndarray:
     """An ``m x m`` regular grid on the unit square ``[0, 1]^2``, in the first two coordinates
-    of R^dim (the rest zero); float64 ``(m**2, dim)``; area 1, open (a boundary)."""
+    of R^dim (the rest zero), ``m >= 2``, ``dim >= 2``; float64 ``(m**2, dim)``; area 1, open
+    (a boundary)."""
+    m, dim = integer("m", m, 2, _MAX_GRID), integer("dim", dim, 2, _MAX_POINTS)
     t = np.linspace(0.0, 1.0, m)
     u, v = (a.reshape(-1) for a in np.meshgrid(t, t, indexing="ij"))
     out = np.zeros((m * m, dim))

@@ -166,19 +166,37 @@ def _check_units(pts, dist, nbrs, nmask) -> None:
     other units by far more or less."""
     rows = np.broadcast_to(np.arange(len(pts))[:, None], nbrs.shape)
     i, j = rows[nmask], nbrs[nmask]
-    # Not the edges within a source region (no change there) nor those to unreachable points.
+    # Not the edges within a source region (no change there), those to unreachable points,
+    # nor those of points moved onto each other (0 / 0: a NaN rate refused the map).
+    length = np.linalg.norm(pts[i] - pts[j], axis=1)
     ok = np.isfinite(dist[i]) & np.isfinite(dist[j]) & ((dist[i] > 0) | (dist[j] > 0))
+    ok &= length > 0
     if np.count_nonzero(ok) < 10:
         return
-    rate = np.median(
-        np.abs(dist[i[ok]] - dist[j[ok]]) / np.linalg.norm(pts[i[ok]] - pts[j[ok]], axis=1)
-    )
+    rate = np.median(np.abs(dist[i[ok]] - dist[j[ok]]) / length[ok])
     if not 0.2 <= rate <= 2.0:
         raise ValueError(
             f"distance changes by {rate:.3g} times the length of a ring edge at the median "
             "(a distance in the points' units: 0.6-0.8); give the distance in the units of "
             "points, e.g. from lmm_jax.distance(points, rings, source)"
         )
+
+
+def _source_points(pts: np.ndarray, source) -> np.ndarray:
+    """``geodesic_path``'s ``source``: point indices, or points ``(n,)`` or ``(m, n)``."""
+    arr = np.asarray(source)
+    if arr.dtype.kind in "iu" and arr.ndim <= 1 and arr.size:
+        if ((arr < 0) | (arr >= len(pts))).any():
+            raise ValueError(f"source indices must be in [0, {len(pts) - 1}], got {source!r}")
+        return pts[arr.reshape(-1)]
+    if arr.dtype.kind != "f" or arr.shape[-1:] != pts.shape[1:] or arr.ndim > 2 or not arr.size:
+        raise TypeError(
+            f"source must be point indices or source points of shape ({pts.shape[1]},) or "
+            f"(m, {pts.shape[1]}), got {source!r}"
+        )
+    if not np.isfinite(arr).all():
+        raise ValueError("source points must be finite")
+    return arr.reshape(-1, pts.shape[1]).astype(np.float64)
 
 
 def geodesic_path(
@@ -191,15 +209,16 @@ def geodesic_path(
     k: int | None = None,
     radius: float | None = None,
     max_steps: int | None = None,
+    source=None,
 ) -> np.ndarray:
     """Trace a geodesic from ``start`` back to the source of a distance map (eq. 28).
 
     Args:
         points: ``(N, n)`` coordinates the distance map was computed on.
         rings: their rings (for the shape check and the default step).
-        distance: ``(N,)`` distance map, e.g. from :func:`distance`; its zeros are the sources.
-            In the points' units (a distance of gradient 1): the path's rules compare its
-            gradient with 1, so one of other units is refused.
+        distance: ``(N,)`` distance map, e.g. from :func:`distance`; its zeros are the sources
+            (unless ``source`` is given). In the points' units (a distance of gradient 1): the
+            path's rules compare its gradient with 1, so one of other units is refused.
         start: a point index, or an ``(n,)`` point on (or near) the sampled surface.
         step: step length along the surface; default half the mean ring edge length ``h``,
             at least ``h / 1000``.
@@ -208,6 +227,10 @@ def geodesic_path(
         radius: support of the MLS fit of the distance (a Wendland weight); default ``3 h``.
         max_steps: a bound on the number of steps (a positive integer); default four times the
             start's distance in steps, plus 100.
+        source: where the path ends, for a map from source points that are not cloud points
+            (``distance(points, rings, source_points)``, which has no zeros): the same source
+            points, ``(n,)`` or ``(m, n)``, or point indices. Default: the zeros of
+            ``distance``.
 
     Returns:
         float64 ``(m, n)`` polyline from ``start`` to the nearest source, its inner points on the
@@ -232,9 +255,15 @@ def geodesic_path(
         raise ValueError(f"distance must have shape ({rings.n_points},), got {dist.shape}")
     if np.isnan(dist).any():
         raise ValueError("distance contains NaN; compute it from finite points")
-    sources = np.flatnonzero(dist == 0)
-    if sources.size == 0:
-        raise ValueError("distance has no zeros, so no source to trace back to")
+    if source is None:
+        ends = pts[dist == 0]
+        if len(ends) == 0:
+            raise ValueError(
+                "distance has no zeros, so no source to trace back to; a map from source points "
+                "that are not cloud points has none: pass them as source="
+            )
+    else:
+        ends = _source_points(pts, source)
     if rings.n_points < 6:
         raise ValueError(
             f"geodesic_path fits quadratics to at least 6 points; this cloud has {rings.n_points}"
@@ -278,9 +307,9 @@ def geodesic_path(
     # caller's units the fits' quadratic terms left lstsq's range, and a sphere's path came
     # out 46% long at a scale of 1e8 (0.3% short at 1e-8).
     unit = 2.0 ** int(np.frexp(edge)[1])
-    pts, dist, current = pts / unit, dist / unit, current / unit
+    pts, dist, current, ends = pts / unit, dist / unit, current / unit, ends / unit
     step, radius, edge = step / unit, radius / unit, edge / unit
-    tree, source_tree = cKDTree(pts), cKDTree(pts[sources])
+    tree, source_tree = cKDTree(pts), cKDTree(ends)
     unit_normal = _oriented_units(_ring_normals(pts, tri), False) if rings.dim == 3 else None
     reachable = np.isfinite(dist)
     off, nearest_point = tree.query(current, k=1)
@@ -304,7 +333,7 @@ def geodesic_path(
     for _ in range(max_steps):
         gap, nearest = source_tree.query(current, k=1)
         if gap <= max(step, edge):
-            path.append(pts[sources[nearest]])
+            path.append(ends[nearest])
             return np.asarray(path) * unit
         offs, near = tree.query(current, k=k)
         if last is not None:

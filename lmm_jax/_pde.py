@@ -89,7 +89,14 @@ def _cg(operator, b, x0, tol, maxiter):
     mode) starts from zero, not from ``x0``: ``x0`` is of the primal's scale and the adjoint's
     right-hand side of the cotangent's, and from that start heat's float32 gradients came out
     up to 2% off for fields of 1e3, off by 10-25 times their size at 1e6 (float64: 3e-8 off
-    at 1e6); from zero they are 1e-5 off (float64 1e-10) at any scale."""
+    at 1e6); from zero they are 1e-5 off (float64 1e-10) at any scale.
+
+    The adjoint solve iterates in units of a power of two near ``max |b|`` (exact), as the
+    forward ones do by their callers' scaling of the data: its right-hand side is the
+    cotangent, of the loss's scale times the solution's, whose squared norm had overflowed
+    (a float32 loss of 1e20, or float32 points of 1e10, where the mass matrix is 1e20), and
+    CG returned its zero start: a zero gradient, or heat's 3.3 times too large and of the
+    wrong sign."""
     if maxiter is None:
         maxiter = 10 * b.size  # jax's (and SciPy's) default
     vdot = functools.partial(jnp.vdot, precision=jax.lax.Precision.HIGHEST)
@@ -118,9 +125,14 @@ def _cg(operator, b, x0, tol, maxiter):
     def from_zero(matvec, b):
         return iterate(matvec, b, jnp.zeros_like(b))
 
+    def adjoint(matvec, b):
+        unit = _field_scale(b)
+        x, residual = from_zero(matvec, b / unit)
+        return x * unit, residual
+
     solve = from_zero if x0 is None else lambda matvec, b: iterate(matvec, b, x0)
     return jax.lax.custom_linear_solve(
-        operator, b, solve, transpose_solve=from_zero, symmetric=True, has_aux=True
+        operator, b, solve, transpose_solve=adjoint, symmetric=True, has_aux=True
     )
 
 
@@ -166,6 +178,11 @@ def _check_solver(tol: float | None, maxiter: int | None, dtype) -> float:
     """Validate the CG settings; ``tol=None`` is 1e-10 in float64 and 1e-5 in float32."""
     if tol is None:
         tol = 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-5
+    if isinstance(tol, jax.core.Tracer):
+        raise TypeError(
+            "tol must be a concrete number (it is a static setting of the solve), not a traced "
+            "value: pass it as a Python float, outside jax.jit's arguments"
+        )
     tol = _validate.real("tol", tol)
     if not 0 < tol < 1:
         raise ValueError(f"tol must be in (0, 1), got {tol}")

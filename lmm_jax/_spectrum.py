@@ -254,15 +254,17 @@ def _fix_signs(vecs):
     return vecs * jnp.where(big < 0, -1.0, 1.0)
 
 
-def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs):
+def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs, shown):
     """The adjoint vectors of the eigenvector VJP on the host; zero where ``g_vecs`` is.
+    ``shown``: the eigenvalues in the caller's units, for the error message (``vals`` are in
+    the normalised mass matrix's).
 
     For M-normalised ``v`` of a simple eigenvalue ``lambda``, ``dv`` is the solution ``x`` of
     ``[[S - lambda M, M v], [v^T M, 0]] [x; mu] = [-(dS - lambda dM) v; 0]`` plus
     ``-(v^T dM v) / 2 v``, and the bordered matrix is symmetric, so ``g^T dv`` needs one solve
     per eigenvector with the right-hand side ``[g; 0]``, whatever ``dS`` and ``dM`` are.
     """
-    vals, vecs, g_vecs = (np.asarray(a) for a in (vals, vecs, g_vecs))
+    vals, vecs, g_vecs, shown = (np.asarray(a) for a in (vals, vecs, g_vecs, shown))
     if not _finite(s_diag, s_off, m_diag, m_off, vals, vecs, g_vecs):
         return np.full_like(vecs, np.nan)
     out = np.zeros_like(vecs)
@@ -274,7 +276,7 @@ def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs):
         gap = np.abs(np.delete(vals, j) - vals[j]).min(initial=np.inf)
         if gap <= 1e-10 * scale:
             raise ValueError(
-                f"eigs: eigenvector {j} belongs to a repeated eigenvalue ({vals[j]:.6g}), where "
+                f"eigs: eigenvector {j} belongs to a repeated eigenvalue ({shown[j]:.6g}), where "
                 "a single eigenvector has no derivative; differentiate a function of the whole "
                 "eigenspace instead (e.g. of the eigenvalues)"
             )
@@ -409,7 +411,8 @@ def _eigs_bwd(k, lumped, symmetrize, method, res, cotangents):
         w = _jax_adjoint(s, m_n, vals_n, vecs_n, g_vecs)
     else:
         shape = jax.ShapeDtypeStruct(vecs.shape, vecs.dtype)
-        w = _on_host(_host_adjoint, shape, *_matrix_parts(s, m_n), vals_n, vecs_n, g_vecs)
+        parts = _matrix_parts(s, m_n)
+        w = _on_host(_host_adjoint, shape, *parts, vals_n, vecs_n, g_vecs, vals)
     # g^T dv = -w^T (dS - lambda dM) v - (g^T v) (v^T dM v) / 2, and d lambda =
     # v^T (dS - lambda dM) v: all bilinear in dS and dM with fixed vectors.
     a = g_vals * vecs - w

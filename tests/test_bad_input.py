@@ -476,3 +476,23 @@ def test_inside_jit_shape_errors_still_raise(cloud):
     rings = lmm.build_rings(cloud)
     with pytest.raises(ValueError, match="rings were built"):
         jax.jit(lmm.area)(jnp.zeros((5, 3)), rings)
+
+
+@pytest.mark.parametrize(
+    ("make", "error", "match"),
+    [
+        (lambda: lmm.random_sphere(3), ValueError, "n must be in"),
+        (lambda: lmm.random_sphere(2.5), TypeError, "n must be an integer"),
+        (lambda: lmm.random_hemisphere(100, n_rim=-1), ValueError, "n_rim"),
+        (lambda: lmm.random_ellipsoid(10, axes=(1, 2)), ValueError, "three positive"),
+        (lambda: lmm.random_ellipsoid(10, axes=(1, 0, 2)), ValueError, "three positive"),
+        (lambda: lmm.flat_torus(0), ValueError, "m must be in"),
+        (lambda: lmm.planar_grid(1), ValueError, "m must be in"),
+        (lambda: lmm.planar_grid(4, dim=1), ValueError, "dim must be in"),
+        (lambda: lmm.icosphere(0), TypeError, "nu must be a positive integer"),
+    ],
+)
+def test_example_clouds_refuse_sizes_no_function_takes(make, error, match):
+    """They had returned clouds of 1-3 points, or failed inside NumPy (IndexError)."""
+    with pytest.raises(error, match=match):
+        make()

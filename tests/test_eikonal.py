@@ -292,6 +292,39 @@ def test_path_from_a_point_off_the_cloud(ico10):
     assert abs(_path_length(path) - np.pi / 2) < 2e-3 * np.pi / 2
 
 
+def test_path_to_a_source_point_between_cloud_points(sphere4k):
+    """A map from a source point off the cloud has no zeros: ``source=`` says where the path
+    ends (it had been refused as having no source)."""
+    points, rings, _, _ = sphere4k
+    source = points[0] + points[int(rings.neighbors[0, 0])]
+    source /= np.linalg.norm(source)
+    d = lmm.distance(points, rings, source)
+    assert np.count_nonzero(np.asarray(d) == 0) == 0
+    with pytest.raises(ValueError, match="no zeros.*pass them as source="):
+        lmm.geodesic_path(points, rings, d, 200)
+    path = lmm.geodesic_path(points, rings, d, 200, source=source)
+    exact = np.arccos(np.clip(source @ points[200], -1, 1))
+    assert np.array_equal(path[-1], source)
+    assert abs(_path_length(path) - exact) < 2e-3 * exact
+    # Point indices as source: the same path as from the map's zeros.
+    d0 = lmm.distance(points, rings, 7)
+    assert np.array_equal(
+        lmm.geodesic_path(points, rings, d0, 200, source=7),
+        lmm.geodesic_path(points, rings, d0, 200),
+    )
+
+
+def test_path_where_points_were_moved_onto_each_other(ellipsoid):
+    """Ring neighbours moved onto each other (as an optimisation can): their edge has no
+    length, and the check of the map's units had got 0 / 0 and refused it."""
+    points, rings = ellipsoid
+    moved = points.copy()
+    moved[5] = moved[int(rings.neighbors[5, 0])]
+    d = np.asarray(lmm.distance(moved, rings, 0))
+    path = lmm.geodesic_path(moved, rings, d, 100)
+    assert np.isfinite(path).all() and abs(_path_length(path) - d[100]) < 0.05 * d[100]
+
+
 # --- gradients ----------------------------------------------------------------------------
 
 
@@ -409,8 +442,9 @@ def test_bad_options_and_points(ellipsoid):
     points, rings = ellipsoid
     with pytest.raises(ValueError, match="method"):
         lmm.distance(points, rings, 0, method="dijkstra")
-    with pytest.raises(ValueError, match="scheme"):
-        lmm.distance(points, rings, 0, scheme="cubic")
+    for scheme in ("cubic", ["planar"]):  # a list was an unhashable TypeError
+        with pytest.raises(ValueError, match="scheme"):
+            lmm.distance(points, rings, 0, scheme=scheme)
     with pytest.raises(ValueError, match="on the sampled surface"):
         lmm.distance(points, rings, np.array([0.0, 0.0, 3.0]))
     with pytest.raises(ValueError, match="finite"):
@@ -435,6 +469,11 @@ def test_bad_path_input(ellipsoid, two_spheres):
         lmm.geodesic_path(points, rings, d[:-1], 5)
     with pytest.raises(ValueError, match="no zeros"):
         lmm.geodesic_path(points, rings, d + 1, 5)
+    for source, error in (("x", TypeError), ([1.0, 2.0], TypeError), ([600], ValueError)):
+        with pytest.raises(error, match="source"):
+            lmm.geodesic_path(points, rings, d, 5, source=source)
+    with pytest.raises(ValueError, match="source points must be finite"):
+        lmm.geodesic_path(points, rings, d, 5, source=np.array([np.nan, 0.0, 0.0]))
     with pytest.raises(ValueError, match="start"):
         lmm.geodesic_path(points, rings, d, 600)
     with pytest.raises(ValueError, match="start"):

@@ -83,6 +83,27 @@ def test_float32_far_from_unit_scale(ellipsoid):
         assert np.linalg.norm(g32 - g64) <= 1e-4 * np.linalg.norm(g64)
 
 
+def test_float64_gradients_over_the_documented_range():
+    """float64 is not rescaled: the gradients hold over the ranges the README gives (the
+    eigenvalues' had been claimed up to 1e75, and were 105% off from 1e52)."""
+    points = lmm.random_ellipsoid(400, seed=3)
+    rings = lmm.build_rings(points)
+    f = jnp.asarray(np.sin(3 * points[:, 0]))
+    # Each loss, its degree in the scale, and the scales at the ends of its range.
+    losses = [
+        (lambda q: lmm.area(q, rings), 1, (1e-70, 1e75)),
+        (lambda q: jnp.sum(f * (lmm.stiffness_matrix(q, rings) @ f)), -1, (1e-70, 1e75)),
+        (lambda q: jnp.sum(lmm.laplacian(q, rings, f) * f), -3, (1e-50, 1e50)),
+        (lambda q: lmm.eigs(q, rings, 5)[0][4], -3, (1e-50, 1e50)),
+        (lambda q: lmm.triangle_geometry(q, rings).inverse_metric.sum(), -3, (1e-35, 1e38)),
+    ]
+    for loss, degree, scales in losses:
+        unit = np.asarray(jax.grad(loss)(jnp.asarray(points)))
+        for c in scales:
+            g = np.asarray(jax.grad(loss)(jnp.asarray(points * c))) / c**degree
+            assert np.abs(g - unit).max() <= 1e-9 * np.abs(unit).max(), (degree, c)
+
+
 def test_grad_agrees_with_jvp_and_is_jittable(ellipsoid, rng):
     points, rings = ellipsoid
     x = jnp.asarray(points)

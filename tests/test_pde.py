@@ -197,6 +197,32 @@ def test_heat_gradient_at_any_field_scale(ellipsoid):
         np.testing.assert_allclose(grad(f * scale), unit, rtol=0, atol=1e-6 * np.abs(unit).max())
 
 
+def test_gradients_at_any_loss_and_coordinate_scale(ellipsoid):
+    """The adjoint solves see the cotangent, of the loss's scale times the solution's. Their
+    squared norm overflowed in float32 for a loss of 1e20, or for points of 1e10 (where the
+    mass matrix is 1e20): CG returned its zero start, so Poisson's gradients were exactly
+    zero and heat's 3.3 times too large, of the wrong sign. They now iterate in units of a
+    power of two near the right-hand side."""
+    points, rings = ellipsoid
+    f = (np.cos(2 * points[:, 0]) + points[:, 2]).astype(np.float32)
+    losses = {
+        "poisson": lambda p, c: c * jnp.sum(lmm.poisson(p, rings, f) * f),
+        "heat": lambda p, c: c * jnp.sum(lmm.heat(p, rings, f, 0.1) * f),
+    }
+    for name, loss in losses.items():
+        unit = np.asarray(jax.grad(loss)(jnp.asarray(points, jnp.float32), 1.0), np.float64)
+        for c in (1e20, 1e-25):
+            g = np.asarray(jax.grad(loss)(jnp.asarray(points, jnp.float32), c), np.float64)
+            assert np.linalg.norm(g / c - unit) <= 1e-3 * np.linalg.norm(unit), (name, c)
+    # Poisson's solution scales as length^2, so its gradient as length.
+    loss = losses["poisson"]
+    unit = np.asarray(jax.grad(loss)(jnp.asarray(points, jnp.float32), 1.0), np.float64)
+    for scale in (1e10, 1e-9):
+        p = jnp.asarray(points * scale, jnp.float32)
+        g = np.asarray(jax.grad(loss)(p, 1.0), np.float64) / scale
+        assert np.linalg.norm(g - unit) <= 1e-3 * np.linalg.norm(unit), scale
+
+
 def test_unconverged_solve_warns(ellipsoid):
     # maxiter=1 returned results 94% (Poisson) and 30% (heat) off on a 300-point sphere,
     # without a word.
@@ -239,6 +265,12 @@ def test_bad_arguments(ellipsoid):
         jax.jit(lambda t: lmm.heat(points, rings, points[:, 0], t))(True)
     with pytest.raises(TypeError, match="tol must be a real number"):
         lmm.poisson(points, rings, points[:, 0], tol="1e-6")
+    for solve in (
+        lambda tol: lmm.poisson(points, rings, points[:, 0], tol=tol),
+        lambda tol: lmm.heat(points, rings, points[:, 0], 0.1, tol=tol),
+    ):
+        with pytest.raises(TypeError, match="tol must be a concrete number"):
+            jax.jit(solve)(1e-8)
     # A truthy string would silently pick the lumped matrix.
     for call in (
         lambda: lmm.poisson(points, rings, points[:, 0], lumped="False"),

@@ -196,7 +196,11 @@ def test_reverse_mode_only_and_dense_hessian_vector_products(rng):
 
 def test_eigenvector_of_a_repeated_eigenvalue_has_no_gradient(ico10):
     points, rings = ico10  # lambda_1 = lambda_2 = lambda_3 on the icosphere, to rounding
-    with pytest.raises(ValueError, match="eigenvector 2 belongs to a repeated eigenvalue"):
+    # The message shows the eigenvalue itself (2, not the solver's 2 / 16 in the mass
+    # matrix's units).
+    lam = float(lmm.eigs(points, rings, 5)[0][2])
+    match = rf"eigenvector 2 belongs to a repeated eigenvalue \({lam:.6g}\)"
+    with pytest.raises(ValueError, match=match):
         jax.grad(lambda p: jnp.sum(lmm.eigs(p, rings, 5)[1][:, 2]))(jnp.asarray(points))
     # The dense JAX path cannot raise under jit: it says so with NaN.
     grad = jax.grad(lambda p: jnp.sum(lmm.eigs(p, rings, 5, method="jax-dense")[1][:, 2]))

@@ -99,27 +99,19 @@ class _Parts(NamedTuple):
         return dot * self.inv_root
 
 
-def ring_fan(rings: Rings) -> jax.Array:
-    """``(N, T + 1)`` int32: each ring's vertices in order, so that the ring triangle ``s`` of
-    row ``i`` is ``(i, fan[i, s], fan[i, s + 1])`` wherever it is real (a row's triangles are a
-    fan, see :class:`Rings`); ``i`` beyond the last real one's ``k``."""
-    tri, mask = rings.triangles, rings.triangle_mask
-    own = tri[:, :1, 0]
-    last = jnp.pad(mask, ((0, 0), (0, 1)))  # real triangles take their j, the next slot a k
-    return jnp.where(
-        last, jnp.concatenate([tri[..., 1], own], 1), jnp.concatenate([own, tri[..., 2]], 1)
-    )
-
-
 def along_rings(x: jax.Array, fan: jax.Array) -> tuple[jax.Array, jax.Array]:
     """``x_j - x_i`` and ``x_k - x_i`` over the ring triangles ``(i, j, k)``, ``(N, T, ...)``
-    for ``x`` ``(N, ...)`` and ``fan`` from :func:`ring_fan`.
+    for ``x`` ``(N, ...)`` and ``fan`` (``Rings.fan``).
 
-    One gather along the fan serves both: against one for ``j`` and one for ``k``, the area at
-    100k points took 13-19 ms instead of 20-28 ms and its gradient 200-223 ms instead of
-    327-332 ms (the transpose of a gather is a scatter, slow on the CPU), with the same bits.
-    Padded slots are not all zero: the first after a row's real triangles holds its last edge,
-    so every kernel masks them (``_Parts.valid``).
+    One gather along the fan serves both, and the transpose of a gather is a scatter, slow on
+    the CPU. Against one gather for ``j`` and one for ``k``, alternated in one process at 100k
+    points: ``jax.grad(area)`` 113 against 192 ms, the gradients of sums over the mass and
+    stiffness matrices' entries 148 and 191 against 209 and 262 ms, ``laplacian`` 135 against
+    172 ms, ``volume`` 14 against 58 ms, and the mass and stiffness matrices and the area the
+    same (50, 49 and 12 ms). The fan is a field of :class:`Rings`: computed inside each kernel
+    from the triangles, it cost the forward kernels 4-30 ms. Padded slots are not all zero: the
+    first after a row's real triangles holds its last edge, so every kernel masks them
+    (``_Parts.valid``).
     """
     along = x[fan] - x[:, None]
     return along[:, :-1], along[:, 1:]
@@ -127,7 +119,7 @@ def along_rings(x: jax.Array, fan: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def _parts(points: jax.Array, rings: Rings) -> _Parts:
     # Corner 0 of every triangle, padding included, is the row's own point: no gather.
-    fan = ring_fan(rings)
+    fan = rings.fan
     e1, e2 = zip(*(along_rings(points[:, d], fan) for d in range(points.shape[1])), strict=True)
     if points.dtype == jnp.float64:
         # Its range holds any realistic cloud (edges within 1e-75 .. 1e75); the scaling

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _validate
-from ._geometry import _parts, power_of_two, ring_fan
+from ._geometry import _parts, power_of_two
 from ._matrices import mass_matrix
 from ._rings import Rings, unfolded
 
@@ -208,8 +208,7 @@ def _volume(points: jax.Array, rings: Rings, method: str) -> jax.Array:
     # x_i . (e1 x e2) from the shared edges it is 6x faster, but rounds differently, and
     # notebook 03's optimisation, whose closest-pair check sits near its bound, then fails.)
     cols = [x[:, d] for d in range(3)]
-    fan = ring_fan(rings)
-    along = [c[fan] for c in cols]  # the corners j and k: ring_fan's slices
+    along = [c[rings.fan] for c in cols]  # the corners j and k: slices of the fan
     cross = _cross([a[:, :-1] for a in along], [a[:, 1:] for a in along])
     det = sum(c[:, None] * w for c, w in zip(cols, cross, strict=True))
     return jnp.sum(jnp.where(_parts(points, rings).valid, det, 0.0)) / 18.0 * scale**3

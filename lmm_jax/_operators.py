@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 
 from . import _validate
-from ._geometry import _parts, along_rings, ring_fan
+from ._geometry import _parts, along_rings
 from ._rings import Rings, unfolded
 
 __all__ = ["gradient", "divergence", "laplacian"]
@@ -44,7 +44,7 @@ def gradient(points: jax.Array, rings: Rings, f: jax.Array) -> jax.Array:
 
 def _differences(f, rings):
     """``f_j - f_i`` and ``f_k - f_i`` over the ring triangles: ``(N, T, m)`` for ``(N, m)``."""
-    return along_rings(f, ring_fan(rings))
+    return along_rings(f, rings.fan)
 
 
 @jax.jit

@@ -225,9 +225,12 @@ class Rings:
             in the oriented tangent frame, consistently across the cloud (outward on a closed
             surface in R^3; on an open one, positive signed volume about its centroid). A row's
             real triangles come first and form a fan: each one's ``k`` is the next one's ``j``
-            (the ring's vertices in order, the kernels' single gather). Padding is
-            ``(i, i, i)``.
+            (the ring's vertices in order: ``fan``). Padding is ``(i, i, i)``.
         triangle_mask: ``(N, T)`` bool, true for real triangles.
+        fan: ``(N, T + 1)`` each ring's vertices in order, so that the ring triangle ``s`` of
+            row ``i`` is ``(i, fan[i, s], fan[i, s + 1])`` wherever it is real; ``i`` beyond
+            the last real one's ``k``. What the kernels gather: one gather serves the ``j``
+            and the ``k`` of every triangle (see ``_geometry.along_rings``).
         triangle_slots: ``(N, T, 2)`` the slots of ``j`` and ``k`` in ``neighbors[i]``.
         neighbors: ``(N, J)`` the union pattern: ``j`` with ``j`` in ring(i) or ``i`` in
             ring(j), or ``i`` and ``j`` both vertices of a ring triangle of a third point (on
@@ -254,6 +257,7 @@ class Rings:
 
     triangles: jax.Array
     triangle_mask: jax.Array
+    fan: jax.Array
     triangle_slots: jax.Array
     neighbors: jax.Array
     neighbor_mask: jax.Array
@@ -311,6 +315,7 @@ class Rings:
             self,
             triangles=widen(self.triangles, triangles, rows[:, :, None]),
             triangle_mask=widen(self.triangle_mask, triangles, False),
+            fan=widen(self.fan, triangles + 1, rows),
             triangle_slots=widen(self.triangle_slots, triangles, 0),
             neighbors=widen(self.neighbors, neighbors, rows),
             neighbor_mask=widen(self.neighbor_mask, neighbors, False),
@@ -2100,6 +2105,7 @@ def _caller_order(order, inv, verts, count, flip, mask, pattern):
     out = {
         "triangles": np.empty((n_pts, n_tri, 3), np.int32),
         "triangle_mask": _rows(mask, inv),
+        "fan": np.empty((n_pts, n_tri + 1), np.int32),
         "triangle_slots": np.empty((n_pts, n_tri, 2), np.int32),
         "neighbors": np.empty((n_pts, width), np.int32),
         "neighbor_mask": _rows(nmask, inv),
@@ -2121,6 +2127,12 @@ def _caller_order(order, inv, verts, count, flip, mask, pattern):
         nxt = np.where(t + 1 < c, t + 1, 0)  # the ring triangle t is (i, v[t], v[nxt[t]])
         tris = _triangle_block(rows, np.where(v >= 0, order[v], -1), m, nxt, np.int32)
         out["triangles"][at] = tris
+        # The fan: each triangle's j, then the last one's k (its padding, i, from the tris').
+        fan = out["fan"][at]
+        fan[:, :n_tri], fan[:, n_tri] = tris[:, :, 1], rows
+        last = m.sum(axis=1)
+        some = np.flatnonzero(last)
+        fan[some, last[some]] = tris[some, last[some] - 1, 2]
         slots = flat_slot.take(reverse)
         out["triangle_slots"][at, :, 0] = slots[:, :n_tri] * m
         out["triangle_slots"][at, :, 1] = _along_rows(slots, nxt) * m

@@ -66,17 +66,15 @@ CLOUDS_WITH_REPAIRS = {
 
 @pytest.mark.parametrize("name", list(CLOUDS_WITH_REPAIRS))
 def test_each_rows_triangles_are_a_fan(name):
-    """The kernels gather each ring's vertices once (``ring_fan``): that needs the real
+    """The kernels gather each ring's vertices once (``Rings.fan``): that needs the real
     triangles of a row first, each one's k the next one's j, after every repair."""
-    from lmm_jax._geometry import ring_fan
-
     rings = lmm.build_rings(CLOUDS_WITH_REPAIRS[name](), allow_isolated=True)
     tris, mask = _ring_lists(rings)
     count = mask.sum(axis=1)
     assert np.array_equal(mask, np.arange(mask.shape[1]) < count[:, None])
     both = mask[:, :-1] & mask[:, 1:]
     assert np.all(tris[:, :-1, 2][both] == tris[:, 1:, 1][both])
-    fan = np.asarray(ring_fan(rings))
+    fan = np.asarray(rings.fan)
     assert np.all(fan[:, :-1][mask] == tris[:, :, 1][mask])
     assert np.all(fan[:, 1:][mask] == tris[:, :, 2][mask])
     padded = np.arange(fan.shape[1]) > count[:, None]

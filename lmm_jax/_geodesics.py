@@ -47,6 +47,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from . import _validate
+from ._eikonal import _sources
 from ._rings import Rings, _facing, _oriented_units, _ring_normals
 
 __all__ = ["geodesic_path"]
@@ -182,23 +183,6 @@ def _check_units(pts, dist, nbrs, nmask) -> None:
         )
 
 
-def _source_points(pts: np.ndarray, source) -> np.ndarray:
-    """``geodesic_path``'s ``source``: point indices, or points ``(n,)`` or ``(m, n)``."""
-    arr = np.asarray(source)
-    if arr.dtype.kind in "iu" and arr.ndim <= 1 and arr.size:
-        if ((arr < 0) | (arr >= len(pts))).any():
-            raise ValueError(f"source indices must be in [0, {len(pts) - 1}], got {source!r}")
-        return pts[arr.reshape(-1)]
-    if arr.dtype.kind != "f" or arr.shape[-1:] != pts.shape[1:] or arr.ndim > 2 or not arr.size:
-        raise TypeError(
-            f"source must be point indices or source points of shape ({pts.shape[1]},) or "
-            f"(m, {pts.shape[1]}), got {source!r}"
-        )
-    if not np.isfinite(arr).all():
-        raise ValueError("source points must be finite")
-    return arr.reshape(-1, pts.shape[1]).astype(np.float64)
-
-
 def geodesic_path(
     points,
     rings: Rings,
@@ -209,7 +193,7 @@ def geodesic_path(
     k: int | None = None,
     radius: float | None = None,
     max_steps: int | None = None,
-    source=None,
+    sources=None,
 ) -> np.ndarray:
     """Trace a geodesic from ``start`` back to the source of a distance map (eq. 28).
 
@@ -217,7 +201,7 @@ def geodesic_path(
         points: ``(N, n)`` coordinates the distance map was computed on.
         rings: their rings (for the shape check and the default step).
         distance: ``(N,)`` distance map, e.g. from :func:`distance`; its zeros are the sources
-            (unless ``source`` is given). In the points' units (a distance of gradient 1): the
+            (unless ``sources`` is given). In the points' units (a distance of gradient 1): the
             path's rules compare its gradient with 1, so one of other units is refused.
         start: a point index, or an ``(n,)`` point on (or near) the sampled surface.
         step: step length along the surface; default half the mean ring edge length ``h``,
@@ -227,10 +211,9 @@ def geodesic_path(
         radius: support of the MLS fit of the distance (a Wendland weight); default ``3 h``.
         max_steps: a bound on the number of steps (a positive integer); default four times the
             start's distance in steps, plus 100.
-        source: where the path ends, for a map from source points that are not cloud points
-            (``distance(points, rings, source_points)``, which has no zeros): the same source
-            points, ``(n,)`` or ``(m, n)``, or point indices. Default: the zeros of
-            ``distance``.
+        sources: where the path ends, as :func:`distance` takes them (point indices, or
+            source points ``(n,)`` or ``(m, n)`` on the surface): for a map from source points
+            that are not cloud points, which has no zeros. Default: the zeros of ``distance``.
 
     Returns:
         float64 ``(m, n)`` polyline from ``start`` to the nearest source, its inner points on the
@@ -255,15 +238,18 @@ def geodesic_path(
         raise ValueError(f"distance must have shape ({rings.n_points},), got {dist.shape}")
     if np.isnan(dist).any():
         raise ValueError("distance contains NaN; compute it from finite points")
-    if source is None:
+    if sources is None:
         ends = pts[dist == 0]
         if len(ends) == 0:
             raise ValueError(
                 "distance has no zeros, so no source to trace back to; a map from source points "
-                "that are not cloud points has none: pass them as source="
+                "that are not cloud points has none: pass them as sources="
             )
     else:
-        ends = _source_points(pts, source)
+        marked, _ = _sources(sources, pts, rings)  # indices, or points on the surface
+        # Points are taken from the caller's array: the checked copy is in JAX's dtype.
+        ends = pts[marked] if marked.any() else np.asarray(sources, np.float64)
+        ends = ends.reshape(-1, rings.dim)
     if rings.n_points < 6:
         raise ValueError(
             f"geodesic_path fits quadratics to at least 6 points; this cloud has {rings.n_points}"

@@ -119,8 +119,8 @@ def along_rings(x: jax.Array, fan: jax.Array) -> tuple[jax.Array, jax.Array]:
 
 def _parts(points: jax.Array, rings: Rings) -> _Parts:
     # Corner 0 of every triangle, padding included, is the row's own point: no gather.
-    fan = rings.fan
-    e1, e2 = zip(*(along_rings(points[:, d], fan) for d in range(points.shape[1])), strict=True)
+    pairs = (along_rings(points[:, d], rings.fan) for d in range(points.shape[1]))
+    e1, e2 = zip(*pairs, strict=True)
     if points.dtype == jnp.float64:
         # Its range holds any realistic cloud (edges within 1e-75 .. 1e75); the scaling
         # cost the mass matrix's first call at 100k points 0.1-0.3 s of compilation.

@@ -293,23 +293,23 @@ def test_path_from_a_point_off_the_cloud(ico10):
 
 
 def test_path_to_a_source_point_between_cloud_points(sphere4k):
-    """A map from a source point off the cloud has no zeros: ``source=`` says where the path
+    """A map from a source point off the cloud has no zeros: ``sources=`` says where the path
     ends (it had been refused as having no source)."""
     points, rings, _, _ = sphere4k
     source = points[0] + points[int(rings.neighbors[0, 0])]
     source /= np.linalg.norm(source)
     d = lmm.distance(points, rings, source)
     assert np.count_nonzero(np.asarray(d) == 0) == 0
-    with pytest.raises(ValueError, match="no zeros.*pass them as source="):
+    with pytest.raises(ValueError, match="no zeros.*pass them as sources="):
         lmm.geodesic_path(points, rings, d, 200)
-    path = lmm.geodesic_path(points, rings, d, 200, source=source)
+    path = lmm.geodesic_path(points, rings, d, 200, sources=source)
     exact = np.arccos(np.clip(source @ points[200], -1, 1))
     assert np.array_equal(path[-1], source)
     assert abs(_path_length(path) - exact) < 2e-3 * exact
     # Point indices as source: the same path as from the map's zeros.
     d0 = lmm.distance(points, rings, 7)
     assert np.array_equal(
-        lmm.geodesic_path(points, rings, d0, 200, source=7),
+        lmm.geodesic_path(points, rings, d0, 200, sources=7),
         lmm.geodesic_path(points, rings, d0, 200),
     )
 
@@ -471,9 +471,9 @@ def test_bad_path_input(ellipsoid, two_spheres):
         lmm.geodesic_path(points, rings, d + 1, 5)
     for source, error in (("x", TypeError), ([1.0, 2.0], TypeError), ([600], ValueError)):
         with pytest.raises(error, match="source"):
-            lmm.geodesic_path(points, rings, d, 5, source=source)
+            lmm.geodesic_path(points, rings, d, 5, sources=source)
     with pytest.raises(ValueError, match="source points must be finite"):
-        lmm.geodesic_path(points, rings, d, 5, source=np.array([np.nan, 0.0, 0.0]))
+        lmm.geodesic_path(points, rings, d, 5, sources=np.array([np.nan, 0.0, 0.0]))
     with pytest.raises(ValueError, match="start"):
         lmm.geodesic_path(points, rings, d, 600)
     with pytest.raises(ValueError, match="start"):

@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as np
 import scipy.sparse as sp
 from jax.experimental import sparse as jsparse
+from scipy.sparse import csgraph
 
 from . import _validate
 from ._geometry import _parts
@@ -65,6 +66,12 @@ class RingMatrix:
         # Checked: another leading size would broadcast against the diagonal, and the gathers
         # of the off-diagonal clamp their indices (a wrong result, not an error).
         # A product passes NaN on, so x's values are not inspected (a host sync per product).
+        if isinstance(x, RingMatrix):
+            raise TypeError(
+                "a RingMatrix multiplies arrays only, not another RingMatrix (the product "
+                "leaves the ring pattern): convert both, e.g. a.to_scipy() @ b.to_scipy(), or "
+                "apply them in turn, a @ (b @ x)"
+            )
         x = _validate.point_field("x", x, self.shape[0], self.diagonal.dtype, finite=False)
         d = self.diagonal.reshape(self.diagonal.shape + (1,) * (x.ndim - 1))
         out = d * x
@@ -246,10 +253,28 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
 
     Returns:
         :class:`RingMatrix`, symmetric, in the dtype of ``points``. Differentiable with respect
-        to ``points`` (at ties of eq. 25 the derivative is the average of both sides).
+        to ``points`` (at ties of eq. 25 the derivative is the average of both sides). With
+        ``"select"`` a point can be left with no coupling at all where rings disagree (5 of
+        1500 sphere points with 2% radial noise): ``eigs`` then warns of the extra zero
+        eigenvalues and ``poisson`` refuses it, in eager calls.
     """
     points = _validate.kernel_points(points, rings)
     return _stiffness(points, rings, check_symmetrize(symmetrize))
+
+
+def coupled_components(points: jax.Array, rings: Rings, symmetrize: str) -> int:
+    """The connected components of the coupling graph of ``S`` (its nonzero off-diagonal
+    entries), for checks before a solve: ``rings.n_components`` unless ``symmetrize`` is
+    ``"select"``, whose S can have more (eq. 25 drops every edge that only one end point has in
+    its ring: on a sphere with radial noise of 2% of its radius, 5 of 1500 points had no
+    coupling left), or when ``points`` are traced and cannot be checked."""
+    if symmetrize != "select" or isinstance(points, jax.core.Tracer):
+        return rings.n_components
+    s = stiffness_matrix(points, rings, symmetrize)
+    coupled = np.asarray(s.offdiag) != 0
+    rows = np.broadcast_to(np.arange(rings.n_points)[:, None], coupled.shape)[coupled]
+    graph = sp.coo_matrix((np.ones(rows.size), (rows, np.asarray(s.columns)[coupled])))
+    return int(csgraph.connected_components(graph.tocsr(), directed=False)[0])
 
 
 @functools.partial(jax.jit, static_argnames="symmetrize")

@@ -34,7 +34,8 @@ def gradient(points: jax.Array, rings: Rings, f: jax.Array) -> jax.Array:
 
     Returns:
         ``(N, n)`` or ``(N, m, n)``: at each point the area-weighted average over its ring of
-        the piecewise-linear gradient, a vector in R^n (tangent to each triangle). Points with
+        the piecewise-linear gradient, a vector in R^n (tangent to each triangle), in the
+        dtype of ``points``. Padded slots and degenerate triangles add nothing; points with
         no non-degenerate triangle get zeros. Differentiable in ``points`` and ``f``.
     """
     points = _validate.kernel_points(points, rings)
@@ -72,7 +73,11 @@ def divergence(points: jax.Array, rings: Rings, vector_field: jax.Array) -> jax.
             components along each triangle count (eq. 6 projects them).
 
     Returns:
-        ``(N,)`` or ``(N, m)``. Differentiable in ``points`` and ``vector_field``.
+        ``(N,)`` or ``(N, m)`` in the dtype of ``points``: at each point the area-weighted ring
+        average of the piecewise-linear divergence, positive where the field spreads out
+        (``div grad = laplacian``: on the unit sphere ``divergence(gradient(Y_lm))`` tends to
+        ``-l(l+1) Y_lm``). Padded slots and degenerate triangles add nothing; points with no
+        non-degenerate triangle get zeros. Differentiable in ``points`` and ``vector_field``.
     """
     points = _validate.kernel_points(points, rings)
     v = _validate.point_field("vector_field", vector_field, rings.n_points, points.dtype)

@@ -19,7 +19,13 @@ import numpy as np
 
 from . import _validate
 from ._geometry import power_of_two
-from ._matrices import RingMatrix, check_symmetrize, mass_matrix, stiffness_matrix
+from ._matrices import (
+    RingMatrix,
+    check_symmetrize,
+    coupled_components,
+    mass_matrix,
+    stiffness_matrix,
+)
 from ._rings import Rings
 
 __all__ = ["poisson", "heat"]
@@ -237,12 +243,19 @@ def poisson(
         raise ValueError(f"f must have shape ({rings.n_points},), got {f.shape}")
     tol = _check_solver(tol, maxiter, points.dtype)
     lumped = _validate.flag("lumped", lumped)
+    symmetrize = check_symmetrize(symmetrize)
     if rings.n_components > 1:
         raise ValueError(
             f"poisson needs a connected cloud, but the rings form {rings.n_components} "
             "components (the solution would be defined only up to one constant each)"
         )
-    u, residual = _poisson(points, rings, f, lumped, check_symmetrize(symmetrize), tol, maxiter)
+    if (parts := coupled_components(points, rings, symmetrize)) > 1:
+        raise ValueError(
+            f"poisson needs a connected stiffness matrix, but with symmetrize='select' it "
+            f"couples the points into {parts} components (eq. 25 drops every edge that only "
+            "one end point has in its ring); use symmetrize='elements' (the default)"
+        )
+    u, residual = _poisson(points, rings, f, lumped, symmetrize, tol, maxiter)
     _check_converged("poisson", tol, maxiter, rings.n_points, residual)
     return u
 
@@ -294,7 +307,8 @@ def heat(
         rings: from :func:`lmm_jax.build_rings`.
         u0: ``(N,)`` initial values.
         t: final time (``> 0``); ``steps`` equal steps of ``dt = t / steps``. Eager calls
-            refuse a ``t`` that is not positive and finite (``ValueError``); a traced one
+            refuse a ``t`` that is not a positive, finite, normal number of the points' dtype
+            (``ValueError``); a traced one
             (under ``jit``) gives NaN everywhere, as traced NaN data do.
         steps: number of implicit steps (first-order accurate in ``dt``).
         lumped, symmetrize, tol, maxiter: as in :func:`poisson`.
@@ -314,9 +328,13 @@ def heat(
     tol = _check_solver(tol, maxiter, points.dtype)
     lumped = _validate.flag("lumped", lumped)
     t = _validate.real("t", t)
-    if not isinstance(t, jax.core.Tracer) and not (np.isfinite(t) and t > 0):
+    info = jnp.finfo(points.dtype)
+    # In the points' dtype, as the kernel sees it: a subnormal t compares as zero there
+    # (XLA's CPU flushes them) and gave NaN everywhere, a float32 t past 3.4e38 inf.
+    if not isinstance(t, jax.core.Tracer) and not info.tiny <= t <= info.max:
         raise ValueError(
-            f"t must be positive and finite, got {t} (as t grows the flow tends to the "
+            f"t must be positive and finite in the points' dtype {info.dtype} (from "
+            f"{info.tiny:.3g} to {info.max:.3g}), got {t} (as t grows the flow tends to the "
             "M-weighted mean of u0)"
         )
     symmetrize = check_symmetrize(symmetrize)

@@ -21,7 +21,13 @@ import scipy.sparse as sp
 import scipy.sparse.linalg as spla
 
 from . import _validate
-from ._matrices import RingMatrix, check_symmetrize, mass_matrix, stiffness_matrix
+from ._matrices import (
+    RingMatrix,
+    check_symmetrize,
+    coupled_components,
+    mass_matrix,
+    stiffness_matrix,
+)
 from ._rings import Rings
 
 __all__ = ["eigs"]
@@ -254,6 +260,14 @@ def _fix_signs(vecs):
     return vecs * jnp.where(big < 0, -1.0, 1.0)
 
 
+def _repeated_tol(dtype) -> float:
+    """The relative gap below which two eigenvalues count as one repeated eigenvalue: 1e-10
+    in float64, 1.2e-4 in float32, where rounding splits a repeated eigenvalue by about 1e-7
+    (the l = 1 triple of an icosphere came out 2e-7 apart, and its eigenvectors' gradients
+    were returned as finite numbers, different for every method)."""
+    return max(1e-10, 1e3 * float(np.finfo(dtype).eps))
+
+
 def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs, shown):
     """The adjoint vectors of the eigenvector VJP on the host; zero where ``g_vecs`` is.
     ``shown``: the eigenvalues in the caller's units, for the error message (``vals`` are in
@@ -274,11 +288,13 @@ def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs, shown)
     scale = max(float(np.abs(vals).max()), np.finfo(vals.dtype).tiny)
     for j in wanted:  # a loop over the differentiated eigenvectors, not over points
         gap = np.abs(np.delete(vals, j) - vals[j]).min(initial=np.inf)
-        if gap <= 1e-10 * scale:
+        if gap <= _repeated_tol(vals.dtype) * scale:
             raise ValueError(
                 f"eigs: eigenvector {j} belongs to a repeated eigenvalue ({shown[j]:.6g}), where "
-                "a single eigenvector has no derivative; differentiate a function of the whole "
-                "eigenspace instead (e.g. of the eigenvalues)"
+                "a single eigenvector has no derivative (and a loss written with eigenvectors "
+                "is differentiated through each of them, even if it depends on their span "
+                "only); differentiate the eigenvalues instead (the sum over the repeated ones "
+                "is differentiable), or only eigenvectors of simple eigenvalues"
             )
     s, m = _host_matrices(s_diag, s_off, m_diag, m_off, cols)
     n = s.shape[0]
@@ -299,7 +315,7 @@ def _jax_adjoint(s: RingMatrix, m: RingMatrix, vals, vecs, g_vecs):
     n = a.shape[0]
     mv = mass @ vecs
     gaps = jnp.abs(vals[:, None] - vals[None, :]) + jnp.diag(jnp.full(vals.shape, jnp.inf))
-    repeated = gaps.min(axis=1) <= 1e-10 * jnp.max(jnp.abs(vals))
+    repeated = gaps.min(axis=1) <= _repeated_tol(vals.dtype) * jnp.max(jnp.abs(vals))
 
     def one(args):
         lam, border, g, bad = args
@@ -415,13 +431,19 @@ def _eigs_bwd(k, lumped, symmetrize, method, res, cotangents):
         w = _on_host(_host_adjoint, shape, *parts, vals_n, vecs_n, g_vecs, vals)
     # g^T dv = -w^T (dS - lambda dM) v - (g^T v) (v^T dM v) / 2, and d lambda =
     # v^T (dS - lambda dM) v: all bilinear in dS and dM with fixed vectors.
-    a = g_vals * vecs - w
+    # Evaluated on the points over 2^e, where M is m_n: with lambda ~ c^-2 and v ~ 1/c the
+    # cotangents of M's entries, lambda v v ~ c^-4, left float32's range (eigenvalue
+    # gradients off by 3% at c = 1e9, NaN at 3e-10); in these units every factor is of order
+    # one. The form is the same number: S v - lambda M v is 2^-e (S v_n - lambda_n M_n v_n).
+    shrink = _pow2(-e, points.dtype)
+    a = (g_vals * vecs - w) * shrink
     c = jnp.sum(g_vecs * vecs, axis=0)
 
     def bilinear(p):
-        s, m = _matrices(p, rings, lumped, symmetrize)
-        mv = m @ vecs
-        return jnp.sum(a * (s @ vecs - vals * mv)) - 0.5 * jnp.sum(c * jnp.sum(vecs * mv, axis=0))
+        s, m = _matrices(p * shrink, rings, lumped, symmetrize)
+        mv = m @ vecs_n
+        form = jnp.sum(a * (s @ vecs_n - vals_n * mv))
+        return form - 0.5 * jnp.sum(c * jnp.sum(vecs_n * mv, axis=0))
 
     (g_points,) = jax.vjp(bilinear, points)[1](jnp.ones((), points.dtype))
     return g_points, None
@@ -459,16 +481,17 @@ def eigs(
             paper's mesh-FEM row there, and is also the more accurate on i.i.d. random spheres
             (E_max 0.0023 against 0.0031 at 16k points), the Neumann hemisphere (0.23% against
             0.39%) and the 64 x 64 flat torus (0.24% against 1.7%).
-        symmetrize: ``"elements"`` (default: the ring triangles as linear elements counted
-            a third, positive semi-definite by construction), ``"average"``,
-            ``"average-raw"`` (eq. 24) or ``"select"`` (eq. 25); see
-            :func:`lmm_jax.stiffness_matrix`. Chosen by measurement: all four agree on the
-            paper's grids and on spheres; where rings disagree, ``"elements"`` is the most
-            accurate. Eigenvalues 1..30 on cheburashka against linear FEM on its mesh: 2.37%
-            (points only; 3.69% ``"average"``, 3.57% ``"average-raw"``, 11.3% ``"select"``,
-            which drops the coupling of every edge that only one end point has in its ring)
-            and 1.91% with the mesh's normals given (3.01% ``"average"``); spot 0.14-0.15%
-            with all but ``"select"`` (0.18%).
+        symmetrize: ``"elements"`` (default: the ring triangles as linear elements counted a third,
+            positive semi-definite by construction), ``"average"``, ``"average-raw"`` (eq. 24: it
+            can make ``S`` indefinite, and then ``"sparse"``, which shifts just below zero, skips
+            the negative eigenvalues that ``"dense"`` returns) or ``"select"`` (eq. 25); see
+            :func:`lmm_jax.stiffness_matrix`. Chosen by measurement: all four agree on the paper's
+            grids and on spheres; where rings disagree, ``"elements"`` is the most accurate.
+            Eigenvalues 1..30 on cheburashka against linear FEM on its mesh: 2.37% (points only;
+            3.69% ``"average"``, 3.57% ``"average-raw"``, 11.3% ``"select"``, which drops the
+            coupling of every edge that only one end point has in its ring) and 1.91% with the
+            mesh's normals given (3.01% ``"average"``); spot 0.14-0.15% with all but ``"select"``
+            (0.18%).
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
             below zero), ``"jax-dense"`` (a dense generalized ``eigh`` in JAX: no host round
             trip, so it also runs under ``jax.vmap`` and on accelerators; O(N^3), for small
@@ -501,7 +524,8 @@ def eigs(
         cluster is differentiable (for the eigenvalues the formula then gives the trace over
         the eigenspace, whatever basis the solver returned; the derivative of one member is
         not defined and the value returned for it depends on that basis). An eigenvector of
-        a numerically repeated eigenvalue (relative gap below 1e-10 to another of the ``k``)
+        a numerically repeated eigenvalue (relative gap below 1e-10 to another of the ``k``
+        in float64, 1.2e-4 in float32)
         raises ``ValueError`` (with ``method="jax-dense"``, which solves densely in JAX, its
         gradient is NaN instead); ``eigs`` cannot see eigenvalue ``k + 1``, so ask for one
         more pair than you differentiate. The sign of each eigenvector (largest entry positive)
@@ -516,7 +540,9 @@ def eigs(
             matrix with a zero row (points moved onto each other: every triangle at a point
             degenerate; under ``jit``, where the values cannot be checked first, every method
             gives NaN there); in the backward pass,
-            ``ValueError`` for an eigenvector of a repeated eigenvalue.
+            ``ValueError`` for an eigenvector of a repeated eigenvalue (under ``jit`` it
+            arrives wrapped by the runtime, as ``jax.errors.JaxRuntimeError``, with the same
+            message).
         RuntimeError: the shift-invert factorization failed, or ARPACK or LOBPCG did not
             converge (in eager mode; under ``jit`` the same message arrives wrapped by the
             runtime).
@@ -551,6 +577,14 @@ def eigs(
         warnings.warn(
             f"the cloud's rings form {rings.n_components} connected components, so the first "
             f"{rings.n_components} eigenvalues are zero (one constant per component)",
+            stacklevel=2,
+        )
+    elif (parts := coupled_components(points, rings, symmetrize)) > 1:
+        warnings.warn(
+            f"with symmetrize='select' the stiffness matrix couples the points into {parts} "
+            f"components, so the first {parts} eigenvalues are zero (eq. 25 drops every edge "
+            "that only one end point has in its ring); symmetrize='elements' (the default) "
+            "keeps them coupled",
             stacklevel=2,
         )
     return _eigs(k, lumped, symmetrize, method, points, rings)

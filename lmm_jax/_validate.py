@@ -132,8 +132,13 @@ def integer(name: str, value, low: int, high: int) -> int:
             raise TypeError
         value = operator.index(value)  # integers and 0-d integer arrays, not 2.0 or "2"
     except Exception:  # noqa: BLE001 - a traced value raises JAX's own error here
+        static = (
+            " known before tracing (a Python int: under jit, a static argument)"
+            if isinstance(value, jax.core.Tracer)
+            else ""
+        )
         raise TypeError(
-            f"{name} must be an integer, got {value!r} ({type(value).__name__})"
+            f"{name} must be an integer{static}, got {value!r} ({type(value).__name__})"
         ) from None
     if not low <= value <= high:
         raise ValueError(f"{name} must be in [{low}, {high}], got {value}")

@@ -133,6 +133,10 @@ def test_integer_options_accept_0d_integer_arrays(cloud):
     for k in (12.0, jnp.asarray(12.0), np.array([12]), True, jnp.asarray(True)):
         with pytest.raises(TypeError, match="k must be an integer"):
             lmm.build_rings(cloud, k=k)
+    # A traced count is named as such: it must be known before tracing.
+    rings = lmm.build_rings(cloud)
+    with pytest.raises(TypeError, match="k must be an integer known before tracing"):
+        jax.jit(lambda k: lmm.eigs(cloud, rings, k))(3)
 
 
 def test_normals_of_any_length(cloud):
@@ -397,6 +401,8 @@ def test_matrix_products_check_their_vector(cloud):
     with pytest.raises(TypeError, match="x must be real"):
         mass @ np.ones(300, complex)
     np.testing.assert_array_equal(mass @ np.ones(300, ">f8"), mass @ np.ones(300))
+    with pytest.raises(TypeError, match="multiplies arrays only, not another RingMatrix"):
+        mass @ mass  # was "x must be a real floating array, got dtype object"
 
 
 def test_field_shapes_checked(cloud):

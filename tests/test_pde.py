@@ -255,6 +255,12 @@ def test_bad_arguments(ellipsoid):
     for t, error in ((np.inf, ValueError), (-1.0, ValueError), ("0.1", TypeError)):
         with pytest.raises(error, match="t must be"):
             lmm.heat(points, rings, points[:, 0], t)
+    # Positive and finite, but zero or inf in the points' dtype, or subnormal (which XLA's
+    # CPU flushes to zero): these gave NaN everywhere.
+    p32 = np.float32(points)
+    for cloud, t in ((points, 1e-310), (points, 5e-324), (p32, 1e-39), (p32, 1e39)):
+        with pytest.raises(ValueError, match="t must be positive and finite in the points'"):
+            lmm.heat(cloud, rings, cloud[:, 0], t)
     for t in (True, None, 1j, [0.1]):
         with pytest.raises(TypeError, match="t must be a real number"):
             lmm.heat(points, rings, points[:, 0], t)

@@ -207,6 +207,37 @@ def test_eigenvector_of_a_repeated_eigenvalue_has_no_gradient(ico10):
     assert np.isnan(np.asarray(grad(jnp.asarray(points)))).all()
 
 
+def test_float32_repeated_eigenvalue_is_detected():
+    """float32 rounding splits the icosphere's l = 1 triple by about 2e-7: a fixed 1e-10 gap
+    let its eigenvectors' gradients through as finite numbers, different for every method."""
+    points = lmm.icosphere(6)
+    rings = lmm.build_rings(points)
+    p32 = jnp.asarray(points, jnp.float32)
+    for method in ("auto", "jax-lobpcg"):
+        with pytest.raises(ValueError, match="eigenvector 2 belongs to a repeated eigenvalue"):
+            jax.grad(lambda p, m=method: jnp.sum(lmm.eigs(p, rings, 10, method=m)[1][:, 2]))(p32)
+    grad = jax.grad(lambda p: jnp.sum(lmm.eigs(p, rings, 10, method="jax-dense")[1][:, 2]))
+    assert np.isnan(np.asarray(grad(p32))).all()
+
+
+@pytest.mark.parametrize("method", ["auto", "jax-dense"])
+def test_float32_eigenvalue_gradients_at_any_scale(method):
+    """Points scaled by c give eigenvalue gradients scaled by c^-3. In float32 the cotangents
+    of the mass matrix's entries, lambda v v ~ c^-4, had left the range: 3% off at c = 1e9,
+    138% at 1e10, NaN at 3e-10. Up to 1e10 the gradient itself, ~ c^-3, is a normal float32."""
+    points = lmm.random_ellipsoid(400, seed=9)
+    rings = lmm.build_rings(points)
+
+    def grad(p):
+        return jax.grad(lambda q: lmm.eigs(q, rings, 6, method=method)[0][4])(p)
+
+    base = np.asarray(grad(jnp.asarray(points)))
+    for c in (1e-12, 3e-10, 1e9, 1e10):
+        scaled = np.asarray(grad(jnp.asarray(points * c, jnp.float32)), np.float64) * c**3
+        err = np.linalg.norm(scaled - base) / np.linalg.norm(base)
+        assert err < 3e-3, (c, err)
+
+
 def test_repeated_eigenvalue_cluster_sum_is_differentiable(ico10, rng):
     """On the sphere lambda_1..3 coincide; their sum has a gradient, checked by differences."""
     points, rings = ico10
@@ -356,6 +387,25 @@ def test_disconnected_cloud_warns_and_has_one_zero_per_component():
     assert float(values[2]) > 1.0
     with pytest.raises(ValueError, match="connected"):
         lmm.poisson(points, rings, points[:, 0])
+
+
+def test_select_stiffness_that_leaves_points_uncoupled_is_reported():
+    """With radial noise of 2% some rings disagree, and eq. 25 leaves points with no coupling:
+    eigs gave six zero eigenvalues without a word and poisson a solution of 8e20."""
+    noise = 1 + 0.02 * np.random.default_rng(3).standard_normal((1500, 1))
+    points = lmm.random_sphere(1500, seed=2) * noise
+    rings = lmm.build_rings(points)
+    assert rings.n_components == 1
+    with pytest.warns(UserWarning, match="couples the points into [2-9] components"):
+        values, _ = lmm.eigs(points, rings, 6, symmetrize="select")
+    assert np.abs(np.asarray(values)).max() < 1e-9
+    with pytest.raises(ValueError, match="connected stiffness matrix"):
+        lmm.poisson(points, rings, points[:, 2], symmetrize="select")
+    # The default keeps them coupled: one zero eigenvalue, no warning.
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        values, _ = lmm.eigs(points, rings, 6)
+    assert float(values[1]) > 1.0
 
 
 def test_solver_failures_are_clear(ellipsoid, monkeypatch):

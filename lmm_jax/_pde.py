@@ -331,7 +331,7 @@ def heat(
     info = jnp.finfo(points.dtype)
     # In the points' dtype, as the kernel sees it: a subnormal t compares as zero there
     # (XLA's CPU flushes them) and gave NaN everywhere, a float32 t past 3.4e38 inf.
-    if not isinstance(t, jax.core.Tracer) and not info.tiny <= t <= info.max:
+    if not isinstance(t, jax.core.Tracer) and not float(info.tiny) <= t <= float(info.max):
         raise ValueError(
             f"t must be positive and finite in the points' dtype {info.dtype} (from "
             f"{info.tiny:.3g} to {info.max:.3g}), got {t} (as t grows the flow tends to the "

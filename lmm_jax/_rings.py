@@ -106,6 +106,7 @@ REPAIR_NEIGHBOR_FRAME = 128  # open or uncertain in its plane, closed in one fro
 
 _K_START = 12  # adaptive start: enough for almost every ring of a uniform sampling
 _K_MAX = 96
+_TIP_REACH = 3.0  # the farthest vertex of a tip's ring, in spacings (see _close_tips)
 _FOLD_K = 48  # the neighbours whose ring normals give the plane of :func:`_close_folds`
 _TIE_TOL = 1e-9  # relative tolerance of the incircle test that counts as a tie
 _REACH_TOL = 1e-6  # a point this close (relative) to a ring's reach can tie with it
@@ -171,6 +172,11 @@ _VOTE_NOISE = 0.005
 # points: at most 0.015 on 100k random unit-sphere points, 0.145 on 500, 0.11 on a torus and a
 # random ellipsoid; 0.7-0.9 where a small sphere lies 0.01-0.1 from a large one.
 _THICK = 0.25
+# A cloud whose PCA neighbourhoods are this thick at the median (the same square root) is a
+# volume, not a surface: 0.55 in a solid cube, 0.56 in a Gaussian blob, 0.50 on a unit
+# sphere with Gaussian noise of its spacing (whose area then came out 2.6 times 4 pi), 0.34
+# with half of it (1.65 times), 0.03 on a clean one and at most 0.13 on spot and cheburashka.
+_VOLUME = 0.45
 # Outliers (see _isolated): points beyond a gap wider than this many times the median spacing
 # of their 6 nearest points, and listed by no other ring. On clean clouds with k=None no point
 # is unlisted (a noisy hemisphere's few are within 0.5-0.9 of it), and the largest ratio of
@@ -178,6 +184,9 @@ _THICK = 0.25
 # unit sphere of 3000 points (1.75-17) added 0.2-3% to its area, a pair 0.3 off 1.1%, 15
 # points 0.5 off 26%.
 _ISOLATED = 2.0
+# A point whose nearest neighbour is closer than this times its mean distance to its 6 nearest
+# is a duplicate (see build_rings).
+_DUPLICATE = 1e-10
 _ISOLATED_GROUP = 8  # outliers are looked for in groups of up to this many points
 _ONE_KEY = 2**21  # below this many points one integer key orders triples (n**3 < 2**63)
 
@@ -249,7 +258,8 @@ class Rings:
             ``REPAIR_PCA_FRAME``, ``REPAIR_FACING``, ``REPAIR_RAY_PARITY``,
             ``REPAIR_NEIGHBOR_FRAME``.
         k: ``(N,)`` int32 neighbours used per point.
-        knn: ``(N, k_pca)`` the PCA neighbourhood of each point (for PCA normals).
+        knn: ``(N, k_pca + 1)`` the PCA neighbourhood of each point, the point itself first
+            (for PCA normals).
         n_points, dim: the cloud's shape ``(N, n)``; static under ``jit``.
         n_boundary: number of open rings; static.
         n_components: connected components of the ring graph; static.
@@ -457,8 +467,8 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.nda
     """Local PCA (eq. 1): ``(N, n, 2)`` orthonormal bases of the tangent planes, spanned by the
     eigenvectors of the two largest eigenvalues of each neighbourhood's covariance, ``(N,)``
     whether the neighbourhood is collinear (no tangent plane; its basis is arbitrary), and
-    ``(N,)`` whether it is thick: its spread off the plane, the third largest eigenvalue, is
-    above ``_THICK**2`` times the largest.
+    ``(N,)`` its thickness: the square root of its spread off the plane, the third largest
+    eigenvalue, over the largest.
     """
     n_pts, dim = points.shape
     if dim == 2:  # a planar domain: its own tangent plane
@@ -486,8 +496,9 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.nda
     # their sum, the trace less the largest, to rounding.
     off_axis = evals[:, :-1].sum(axis=1)
     collinear = off_axis < 1e-10 * np.maximum(evals[:, -1], np.finfo(float).tiny)
-    thick = evals[:, -3] > _THICK**2 * evals[:, -1]
-    return np.concatenate([p[1] for p in parts]), collinear, thick
+    # (The closed form can give a flat neighbourhood's smallest a rounding below zero.)
+    thickness = np.sqrt(np.maximum(evals[:, -3], 0.0) / np.maximum(evals[:, -1], 1e-300))
+    return np.concatenate([p[1] for p in parts]), collinear, thickness
 
 
 def _eigen_3x3(a00, a11, a22, a01, a02, a12) -> tuple[np.ndarray, np.ndarray]:
@@ -1310,7 +1321,8 @@ def _local_rings(points, frames, centres, nbr, priority):
     cx, cy = ax.take(nxt), ay.take(nxt)
     tri_valid = valid & ((slot + 1 < count) | ~is_open)
     edge = np.sqrt((cx - ax) ** 2 + (cy - ay) ** 2)
-    inv_dist = np.where(tri_valid, edge / np.maximum(np.abs(ax * cy - ay * cx), 1e-300), 0.0)
+    with np.errstate(over="ignore"):  # inf: a reach no K certifies (e.g. a far component)
+        inv_dist = np.where(tri_valid, edge / np.maximum(np.abs(ax * cy - ay * cx), 1e-300), 0.0)
     reach = np.where(is_open, np.inf, inv_dist.max(axis=0))
     return verts.T, count, is_open, tie, on_normal.any(axis=0), reach
 
@@ -2009,7 +2021,8 @@ def _retry_uncertain(
     triangles across the feature whose circles no K can certify. The plane of the mean
     oriented ring normal of the certain, closed neighbours ``near`` ``(N, K)`` is better. A
     ring still open there goes to :func:`_close_tips`, and one still open after that to
-    :func:`_close_folds`. A genuine boundary stays open in all.
+    :func:`_close_folds`. A genuine boundary stays open in all, unless the rings around
+    it closed (see :func:`_close_tips`).
     ``spacing`` ``(N,)``: each point's mean distance to its 6 nearest points.
     """
     redo = np.flatnonzero(~ring[4])
@@ -2024,25 +2037,35 @@ def _retry_uncertain(
     dist = np.linalg.norm(pts[old] - pts[redo, None], axis=2)
     near_lost = lost & (dist < spacing[redo, None])
     done = _replace_rows(ring, redo, out, ~out[2] & (ring[2][redo] | ~near_lost.any(axis=1)))
-    tips = _close_tips(pts, frames, ring, near, redo[out[2] & ring[2][redo]], rebuild)
+    tips = _close_tips(pts, frames, ring, near, spacing, redo[out[2] & ring[2][redo]], rebuild)
     folds = _close_folds(pts, frames, ring, redo, find, normal, flip, rebuild)
     return np.concatenate([done, tips, folds])
 
 
-def _close_tips(pts, frames, ring: list, near, rows, rebuild) -> np.ndarray:
+def _close_tips(pts, frames, ring: list, near, spacing, rows, rebuild) -> np.ndarray:
     """Rebuild, in place on ``frames`` and ``ring``, the open rings ``rows`` whose two ends
     are closed rings across the mean direction from the point to its neighbours ``near``
     ``(N, K)``; keep those that close. Returns the rows replaced.
 
     Between closed rings an open one is no boundary (whose open rings have open ends) but a
     sharp tip: every neighbour lies on one side of any plane near the surface, in a cone about
-    their mean direction, and across that axis they surround the tip.
+    their mean direction, and across that axis they surround the tip. A new ring is kept if it
+    closes within ``_TIP_REACH`` times the point's ``spacing`` ``(N,)`` (its mean distance to
+    its 6 nearest points).
     """
     rows = _between_closed(ring, rows)
     towards = pts[near[rows]] - pts[rows, None]
     axis = (towards / np.linalg.norm(towards, axis=2, keepdims=True)).sum(axis=1)
     rows, out = _rebuild_across(frames, rows, axis, rebuild)
-    return rows if out is None else _replace_rows(ring, rows, out, ~out[2])
+    if out is None:
+        return rows
+    # A tip's ring is of its nearest points. One reaching farther closes a genuine boundary
+    # whose neighbours' rings closed (an open cylinder's rims, sampled short of them: 2.8-6.6
+    # spacings, across the mouth; tips of a thin pancake's rim and of cheburashka 1.1-3.3).
+    verts, centre = out[0], pts[rows, None]
+    reach = np.where(verts >= 0, np.linalg.norm(pts[np.maximum(verts, 0)] - centre, axis=2), 0)
+    near_enough = reach.max(axis=1) <= _TIP_REACH * spacing[rows]
+    return _replace_rows(ring, rows, out, ~out[2] & near_enough)
 
 
 def _closed_mean(ring: list, normal, flip, near) -> np.ndarray:
@@ -2167,6 +2190,17 @@ def _median6(a: np.ndarray) -> np.ndarray:
     return 0.5 * (np.maximum(a[1], a[3]) + a[2])
 
 
+def _beyond_gap(dist, idx, spacing) -> np.ndarray:
+    """The points beyond a gap (see :func:`_isolated`), from the KNN distances alone."""
+    m_max = min(_ISOLATED_GROUP, dist.shape[1] - 1, (dist.shape[0] - 1) // 2)
+    # Neighbour-major copies: the tests then run along contiguous rows (half the time).
+    near = np.ascontiguousarray(dist[:, : m_max + 1].T)
+    # The median spacing of the 6 nearest: a few outliers near one another do not raise it.
+    ref = _ISOLATED * _median6(spacing.take(np.ascontiguousarray(idx[:, 1:7].T)))
+    beyond = near[1:]
+    return ((beyond > ref) & (beyond > 2.0 * near[:-1])).any(axis=0)
+
+
 def _isolated(dist, idx, spacing, neighbors, nmask, twin, in_ring) -> np.ndarray:
     """Outliers, off the surface: the points beyond a gap, whose rings no ring outside them
     lists (by the pattern of :func:`_pattern`); their rings tie them to the surface with long
@@ -2179,13 +2213,7 @@ def _isolated(dist, idx, spacing, neighbors, nmask, twin, in_ring) -> np.ndarray
     only by each other's are kept, by rounds that drop the points another ring lists (a few
     outliers far apart list one another and nobody else)."""
     n_pts = dist.shape[0]
-    m_max = min(_ISOLATED_GROUP, dist.shape[1] - 1, (n_pts - 1) // 2)
-    # Neighbour-major copies: the tests then run along contiguous rows (half the time).
-    near = np.ascontiguousarray(dist[:, : m_max + 1].T)
-    # The median spacing of the 6 nearest: a few outliers near one another do not raise it.
-    ref = _ISOLATED * _median6(spacing.take(np.ascontiguousarray(idx[:, 1:7].T)))
-    beyond = near[1:]
-    gap = ((beyond > ref) & (beyond > 2.0 * near[:-1])).any(axis=0)
+    gap = _beyond_gap(dist, idx, spacing)
     out = np.zeros(n_pts, bool)
     rows = np.flatnonzero(gap)
     # Who lists each of them: the neighbours whose rings list it (the twin entries).
@@ -2221,17 +2249,18 @@ def build_rings(
             where the ring is open or not certain, up to ``k_max``. An integer uses exactly that
             many neighbours everywhere (the paper's fixed K), in ``[3, N - 1]``.
         k_pca: neighbours of the PCA tangent estimate (eq. 1); default ``min(12, N // 2)``,
-            or ``k`` when ``k`` is given. (On a cloud of fewer than 24 points a neighbourhood of
-            all the others has no plane: the 12 vertices of an icosahedron, or a cube's 8,
-            came out with nearly every ring open and 41% or 67% of the area missing; with
-            ``N // 2`` both come out exact.)
+            or ``min(k, N // 2)`` when ``k`` is given. (A neighbourhood of all the others has
+            no plane: the 12 vertices of an icosahedron, or a cube's 8, came out with nearly
+            every ring open and 41% or 67% of the area missing; with ``N // 2`` both come out
+            exact. ``k = N - 1`` on 1000 random sphere points left 4 rings open.)
         k_max: cap of the adaptive K; default ``min(96, N - 1)``, where the rings it leaves
             open although closed rings list them with triangles reaching beyond their 96
             nearest points (the edge of a cluster denser than its surroundings) get one more
             doubling, and keep it where it certifies them closed.
         normals: optional ``(N, 3)`` normals of a cloud in R^3 (e.g. from a scanner, or a mesh's
             vertex normals), used for the tangent planes instead of the PCA estimate (eq. 1);
-            their length is ignored. Where a part of the surface is thinner than the sampling,
+            their length is ignored (a row shorter than 1e-12 of the longest counts as zero
+            and is refused). Where a part of the surface is thinner than the sampling,
             PCA tilts towards the far side and given normals are more accurate. When they are
             consistently oriented (either side), they also keep the far face of a thin part or
             a narrow gap out of the rings (``REPAIR_FACING``); with arbitrary signs they give
@@ -2292,7 +2321,7 @@ def build_rings(
         )
     else:
         k0 = k_max = _validate.integer("k", k, 3, n_pts - 1)
-    kp = min(_K_START, n_pts // 2) if k is None else k0
+    kp = min(_K_START if k is None else k0, max(n_pts // 2, 2))
     kp = _validate.integer("k_pca", kp if k_pca is None else k_pca, 2, n_pts - 1)
 
     # The construction takes products of up to eight lengths or inverse lengths (the ring
@@ -2301,14 +2330,16 @@ def build_rings(
     # the k-d tree's distances overflowed. So a cloud beyond 2**+-16 is scaled to unit size by
     # a power of two: exactly, and the rings do not depend on scale (they are the same bits).
     big = np.abs(pts).max()
-    if not 2.0**-16 <= big <= 2.0**16:
-        pts = np.ldexp(pts, -int(np.frexp(big)[1]))
+    shift = 0 if 2.0**-16 <= big <= 2.0**16 else int(np.frexp(big)[1])
+    pts = np.ldexp(pts, -shift)
     centred = pts - pts.mean(axis=0)
     spread = np.linalg.eigvalsh(centred.T @ centred)[::-1]
     if spread[0] == 0.0:
         raise ValueError("points are all identical: a surface needs distinct points")
-    if spread[1] <= 1e-20 * spread[0]:
-        raise ValueError("points are collinear: they sample a curve, not a 2-manifold")
+    # Only a suspicion: one point far from the rest (1e12 off a unit sphere) makes any cloud
+    # look like a line. The local PCA below decides (points on a line in general position
+    # have a spread off it of 1e-16 of their spread along it, from rounding).
+    line = spread[1] <= 1e-12 * spread[0]
 
     # Work in the k-d tree's leaf order: neighbours are then close in memory, which makes the
     # gathers of the construction faster (10% at 100k points, 35% at 400k). Results are
@@ -2325,19 +2356,43 @@ def build_rings(
 
     dist, idx = find(pts, min(max(k0, kp) + 2, n_pts))
     spacing = dist[:, 1:7].mean(axis=1)  # each point's mean distance to its 6 nearest
-    scale = np.sqrt(spread[0] / n_pts)
-    dup = dist[:, 1] <= 1e-12 * scale
+    # Relative to the spacing around each point, not to the cloud's size: a far outlier or a
+    # far component made the size huge and close neighbours "duplicates". Closer than this,
+    # the cotangents of its triangles (~ 1 / this) cost the eigenvalues 1e-7 of their digits.
+    dup = dist[:, 1] <= _DUPLICATE * spacing
     if dup.any():
         dup_rows = np.zeros(n_pts, bool)
         dup_rows[order[dup]] = True
+        first = np.flatnonzero(dup)[np.argmin(order[dup])]
         raise ValueError(
             f"points has duplicate (coincident) points: {np.count_nonzero(dup)} points have a "
-            f"twin within {1e-12 * scale:.3g}, 1e-12 of the cloud's size (first: "
-            f"{_validate._first_bad(dup_rows)}); remove them first, e.g. points = "
-            "np.unique(points, axis=0) for exact duplicates"
+            f"twin closer than {_DUPLICATE:g} of their mean distance to their 6 nearest points "
+            f"(first: {_validate._first_bad(dup_rows)}; row {order[first]} has one at "
+            f"{np.ldexp(dist[first, 1], shift):.3g}); remove or merge them first, e.g. points "
+            "= np.unique(points, axis=0) for exact duplicates"
         )
+    if line or normals is None:
+        frames, collinear, thickness = _pca_frames(pts, idx[:, : kp + 1])
+        if line and collinear.all():
+            raise ValueError("points are collinear: they sample a curve, not a 2-manifold")
+        thick = thickness > _THICK
+        # Only where the neighbourhoods are small parts of the cloud: the 6 neighbours of an
+        # icosahedron's vertex, a cap of the whole, are 0.51 thick.
+        median = np.median(thickness)
+        if normals is None and n_pts >= 8 * (kp + 1) and median > _VOLUME:
+            raise ValueError(
+                f"points do not sample a surface: the {kp} nearest neighbours of half the "
+                f"points spread off their best plane by more than {median:.2f} of their "
+                f"spread along it (above {_VOLUME}): a volume, or noise as large as the "
+                "spacing (which adds area: Gaussian noise of the spacing on a unit sphere gave "
+                "2.6 times its area); denoise or smooth the cloud first"
+            )
     if normals is None:
-        frames, collinear, thick = _pca_frames(pts, idx[:, : kp + 1])
+        # With the adaptive K, a point alone beyond a gap is left to the outlier test below,
+        # whose error names it (a point 1e5 off a unit sphere has a collinear neighbourhood:
+        # the sphere seen from afar); its plane is then arbitrary.
+        if collinear.any() and k is None and k_max >= _K_START:
+            collinear &= ~_beyond_gap(dist, idx, spacing)
         if collinear.any():
             raise ValueError(
                 f"degenerate neighbourhoods: the {kp} nearest neighbours of "
@@ -2361,7 +2416,7 @@ def build_rings(
         retried = np.zeros(n_pts, np.uint8)
     else:
         retried = _repair_with_normals(pts, given, frames, idx[:, : kp + 1], ring, rebuild)
-        tips = _close_tips(pts, frames, ring, near, np.flatnonzero(ring[2]), rebuild)
+        tips = _close_tips(pts, frames, ring, near, spacing, np.flatnonzero(ring[2]), rebuild)
         retried[tips] |= REPAIR_NEIGHBOR_FRAME
     if k is None and k_max_default and k_max < n_pts - 1:
         # Open rings that closed rings contradict get one more doubling of K, kept where it

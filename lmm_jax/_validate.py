@@ -96,8 +96,9 @@ def host_normals(normals, shape: tuple[int, int]) -> np.ndarray:
     )
     if bad.any():
         raise ValueError(
-            f"normals has {np.count_nonzero(bad)} rows that are zero, NaN or infinite "
-            f"(first: {_first_bad(bad)}); give every point a finite nonzero normal"
+            f"normals has {np.count_nonzero(bad)} rows that are zero, NaN or infinite, or "
+            f"shorter than 1e-12 of the longest (first: {_first_bad(bad)}); give every point "
+            "a finite nonzero normal"
         )
     return arr
 

@@ -333,6 +333,19 @@ def _ellipsoid_area(a, b, c):
     )
 
 
+def test_open_cylinder_rims_stay_open():
+    """Random points on an open unit cylinder, none on its rims: rim rings whose neighbours'
+    rings had closed were taken for tips and closed across the mouth, and the area came out
+    0.86% above the exact 4 pi; the points stop short of the rims, so a faithful
+    triangulation is below it (a Delaunay one in (angle, height), 1.6% below)."""
+    rng = np.random.default_rng(0)
+    theta, height = 2 * np.pi * rng.random(3000), 2 * rng.random(3000) - 1
+    points = np.c_[np.cos(theta), np.sin(theta), height]
+    rings = lmm.build_rings(points)
+    assert rings.n_boundary >= 20
+    assert -0.02 < float(lmm.area(points, rings)) / (4 * np.pi) - 1 < 0.003
+
+
 def test_given_normals_resolve_a_thin_shape():
     # A pancake 0.1 thick sampled at a spacing of about 0.02: near the rim both faces fall in
     # each neighbourhood, PCA planes tilt and rings open or cross to the far face. From the

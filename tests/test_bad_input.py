@@ -1,5 +1,7 @@
 """Bad input gets a clear TypeError or ValueError naming the problem."""
 
+import re
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -152,6 +154,55 @@ def test_duplicate_points_rejected(cloud):
     points = np.concatenate([cloud, cloud[[5, 40]]])
     with pytest.raises(ValueError, match="duplicate.*np.unique"):
         lmm.build_rings(points)
+    # Near-duplicates, relative to the spacing around them (0.2 here), and the distance in
+    # the caller's units (it was given in those of the internal rescaling).
+    for scale in (1.0, 1e100):
+        twin = np.concatenate([cloud, cloud[:1] + 2e-12]) * scale
+        shown = re.escape(f"row 0 has one at {3.46e-12 * scale:.3g})")
+        with pytest.raises(ValueError, match=shown):
+            lmm.build_rings(twin)
+    lmm.build_rings(np.concatenate([cloud, cloud[:1] + 1e-9]))  # 5e-9 of the spacing
+
+
+def test_volumes_are_not_surfaces():
+    """A solid cube gave closed rings, an area of 14.7 and a volume of 0.66 (and took 15 s and
+    1 GB at 12k points); noise as large as the spacing is refused the same way."""
+    rng = np.random.default_rng(0)
+    sphere = lmm.random_sphere(3000, seed=0)
+    spacing = float(cKDTree(sphere).query(sphere, 7)[0][:, 1:].mean())
+    for cloud in (
+        rng.random((3000, 3)),
+        rng.standard_normal((3000, 3)),
+        sphere + spacing * rng.standard_normal(sphere.shape),
+    ):
+        with pytest.raises(ValueError, match="points do not sample a surface"):
+            lmm.build_rings(cloud)
+    # Half that noise passes (its area is 65% too large: a known shortfall), and so do
+    # small clouds, whose neighbourhoods are large parts of the whole.
+    lmm.build_rings(sphere + 0.5 * spacing * rng.standard_normal(sphere.shape))
+    lmm.build_rings(lmm.icosphere(1))
+
+
+def test_far_outliers_and_components_are_told_apart():
+    """The global checks were scaled by the whole cloud's spread: one point 1e5-1e10 off a
+    unit sphere was called a degenerate neighbourhood, at 1e11 ten sphere points duplicates,
+    at 1e12 the cloud collinear; a second component 1e10 away gave "duplicate points"."""
+    sphere = lmm.random_sphere(3000, seed=1)
+    for far in (1e5, 1e11, 1e12, 1e20):
+        with pytest.raises(ValueError, match=r"1 isolated point\(s\) \(rows 3000\)"):
+            lmm.build_rings(np.vstack([sphere, [[far, 0.0, 0.0]]]))
+    patch = np.c_[np.random.default_rng(0).random((500, 2)), np.zeros(500)]
+    apart = sum(float(lmm.area(p, lmm.build_rings(p))) for p in (sphere, patch))
+    for far in (1e10, 1e11):
+        points = np.vstack([sphere, patch + [far, 0.0, 0.0]])
+        rings = lmm.build_rings(points)
+        assert rings.n_components == 2
+        assert float(lmm.area(points, rings)) == pytest.approx(apart, rel=1e-6)
+    # Points on a line are refused with given normals too, which need no PCA plane.
+    line = np.outer(np.arange(20.0), [1.0, 2.0, 3.0])
+    for normals in (None, np.tile([0.0, 0.0, 1.0], (20, 1))):
+        with pytest.raises(ValueError, match="points are collinear: they sample a curve"):
+            lmm.build_rings(line, normals=normals)
 
 
 def _scattered(n, radius, seed):

@@ -257,12 +257,13 @@ def _sweep(g: _Edges, points, d, fixed, scheme: str, max_rounds: int):
     of Euclidean distance to the nearest source), until a sweep changes nothing. An ordered
     sweep carries a correction all the way downstream, so few sweeps are needed."""
     tol = _tolerance(g)
-    src = jnp.flatnonzero(fixed, size=fixed.shape[0], fill_value=0)
+    seeded = jnp.isfinite(d)
+    src = jnp.flatnonzero(seeded, size=seeded.shape[0], fill_value=0)
 
     def nearest(m, key):
         return jnp.minimum(key, d[src[m]] + jnp.linalg.norm(points - points[src[m]], axis=1))
 
-    key = jax.lax.fori_loop(0, jnp.sum(fixed), nearest, jnp.full_like(d, jnp.inf))
+    key = jax.lax.fori_loop(0, jnp.sum(seeded), nearest, jnp.full_like(d, jnp.inf))
 
     def body(state):
         d, key, _, it = state
@@ -281,16 +282,20 @@ def _sweep(g: _Edges, points, d, fixed, scheme: str, max_rounds: int):
 
 
 def _seeds(points, rings: Rings, marked, targets):
-    """The fixed points and their values: every source and its ring vertices, at their
-    Euclidean distance to it (a differentiable function of ``points``; a point listed twice
-    takes the smaller). Sources are the points ``marked`` (N,) or, for source points
-    ``targets`` (m, n) off the cloud, the nearest cloud point of each.
+    """The fixed points, the sources ``marked`` (N,) at 0, and every point's seed: its
+    Euclidean distance to a source whose ring lists it (the smallest, if several do), ``inf``
+    elsewhere (a differentiable function of ``points``). For source points ``targets``
+    (m, n) off the cloud, nothing is fixed and the seeds are of the nearest cloud point of
+    each and its ring vertices.
 
-    At a marked source that is what the triangle updates give its ring vertices from it (an
-    edge of its ring is an edge of theirs), and they also reach a source that is in no other
-    ring: without them nothing left such a point (on a noisy sphere, 3999 of 4000 distances
-    were inf). Marked sources are taken by mask, over every row, so that the shapes do not
-    depend on how many there are (one compilation per cloud)."""
+    A seed is one more candidate of the point's equation, beside its triangle updates, not a
+    fixed value: fixed, a ring vertex of one source kept that distance when another source
+    was nearer (twice the distance to the nearer one on a sphere with two sources). At a
+    marked source it is what the triangle updates give its ring vertices (an edge of its ring
+    is an edge of theirs), and it also reaches a source that is in no other ring: without
+    the seeds nothing left such a point (on a noisy sphere, 3999 of 4000 distances were inf).
+    Marked sources are taken by mask, over every row, so that the shapes do not depend on how
+    many there are (one compilation per cloud)."""
     n = points.shape[0]
     if targets.shape[0]:
         nearest = jnp.argmin(jnp.sum((points[None] - targets[:, None]) ** 2, axis=-1), axis=1)
@@ -303,22 +308,21 @@ def _seeds(points, rings: Rings, marked, targets):
     pairs = jnp.concatenate([centre[:, None], ring], axis=1).reshape(-1)
     gap = points[pairs].reshape(live.shape + (-1,)) - anchors[:, None]
     length = jnp.where(live, _length(jnp.sum(gap * gap, axis=-1)), jnp.inf).reshape(-1)
-    value = jnp.full(n, jnp.inf, points.dtype).at[pairs].min(length)
-    fixed = jnp.zeros(n, bool).at[pairs].max(live.reshape(-1))
-    return fixed, jnp.where(fixed, value, 0.0)
+    return marked, jnp.full(n, jnp.inf, points.dtype).at[pairs].min(length)
 
 
-def _solve(points, rings: Rings, fixed, d0, method: str, scheme: str) -> jax.Array:
+def _solve(points, rings: Rings, fixed, seed, method: str, scheme: str) -> jax.Array:
     g = _edges(points, rings)
-    d = jnp.where(fixed, d0, jnp.inf).astype(points.dtype)
+    d = seed.astype(points.dtype)  # 0 at the fixed sources
     if method == "fmm":
         d = _fmm(g, rings, d, fixed, scheme)
         # Exact up to ties and rounding; one pass over all points confirms it.
         return _parallel(g, rings, d, fixed, scheme, ~fixed & jnp.isfinite(d))
     if method == "sweep":
         return _sweep(g, points, d, fixed, scheme, points.shape[0])
-    near_source = jnp.any(fixed[rings.neighbors] & rings.neighbor_mask, axis=1) & ~fixed
-    return _parallel(g, rings, d, fixed, scheme, near_source)
+    known = jnp.isfinite(d)
+    near_seeds = known | jnp.any(known[rings.neighbors] & rings.neighbor_mask, axis=1)
+    return _parallel(g, rings, d, fixed, scheme, near_seeds & ~fixed)
 
 
 @functools.partial(jax.jit, static_argnames=("method", "scheme"))
@@ -352,22 +356,25 @@ def _adjoint(scheme, points, rings, marked, targets, d, g_d):
     rings = unfolded(rings)
     n = d.shape[0]
     rows = jnp.arange(n)
-    fixed, _ = _seeds(points, rings, marked, targets)
-    # The active triangle of every point at the solution; fixed points are functions of the
-    # points alone (0 at source indices), unreachable ones constants (inf).
-    best = jnp.argmin(_updates(_edges(points, rings), d, rows, scheme), axis=-1)
-    live = ~fixed & jnp.isfinite(d)
-    d0 = jnp.where(jnp.isfinite(d), d, 0.0)
+    fixed, seed = _seeds(points, rings, marked, targets)
+    # The active branch of every point at the solution: its seed, a function of the points
+    # alone (0 at the fixed sources), or its best triangle; unreachable points are constants.
+    updates = _updates(_edges(points, rings), d, rows, scheme)
+    best = jnp.argmin(updates, axis=-1)
+    by_seed = fixed | (seed <= jnp.min(updates, axis=-1))
+    reached = jnp.isfinite(d)
+    live = ~by_seed & reached
+    d0 = jnp.where(reached, d, 0.0)
 
     def active(values, p):
         g = _edges(p, rings)
         g = jax.tree.map(lambda x: jnp.take_along_axis(x, best[:, None], axis=1), g)
-        values = jnp.where(jnp.isfinite(d), values, jnp.inf)
+        values = jnp.where(reached, values, jnp.inf)
         update = jnp.where(live, _updates(g, values, rows, scheme)[:, 0], 0.0)
-        return jnp.where(fixed, _seeds(p, rings, marked, targets)[1], update)
+        return jnp.where(by_seed, _seeds(p, rings, marked, targets)[1], update)
 
     _, pullback = jax.vjp(active, d0, points)
-    rhs = jnp.where(live | fixed, g_d, 0.0)
+    rhs = jnp.where(reached, g_d, 0.0)
     tol = 1e3 * jnp.finfo(d.dtype).eps
 
     # (I - A)^T lam = rhs by its Neumann series, exact once it has run down every upwind chain.

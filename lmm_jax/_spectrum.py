@@ -268,6 +268,31 @@ def _repeated_tol(dtype) -> float:
     return max(1e-10, 1e3 * float(np.finfo(dtype).eps))
 
 
+def _split_clusters(vals, g_vals):
+    """Whether the cotangents ``g_vals`` weigh the members of a numerically repeated eigenvalue
+    differently (each such eigenvalue, NaN elsewhere), where the loss has no derivative."""
+    close = jnp.abs(vals[:, None] - vals[None, :]) <= _repeated_tol(vals.dtype) * jnp.max(
+        jnp.abs(vals)
+    )
+    split = jnp.any(close & (g_vals[:, None] != g_vals[None, :]), axis=1)
+    return jnp.any(split), jnp.where(split, vals, jnp.nan)
+
+
+def _warn_split(shown) -> None:
+    shown = np.asarray(shown).reshape(-1)
+    shown = np.unique(shown[np.isfinite(shown)])
+    if shown.size:  # (under vmap every batch element calls; those with no split say nothing)
+        warnings.warn(
+            "eigs: the loss weighs the members of a repeated eigenvalue differently "
+            f"({', '.join(f'{v:.6g}' for v in shown)}), where it has no derivative: the "
+            "gradient returned depends on the basis the solver chose; use the sum (or any "
+            "symmetric function) over each repeated eigenvalue's members, and ask for k past "
+            "the last of them",
+            RuntimeWarning,
+            stacklevel=2,
+        )
+
+
 def _host_adjoint(s_diag, s_off, m_diag, m_off, cols, vals, vecs, g_vecs, shown):
     """The adjoint vectors of the eigenvector VJP on the host; zero where ``g_vecs`` is.
     ``shown``: the eigenvalues in the caller's units, for the error message (``vals`` are in
@@ -417,6 +442,8 @@ def _eigs_fwd(k, lumped, symmetrize, method, points, rings):
 def _eigs_bwd(k, lumped, symmetrize, method, res, cotangents):
     points, rings, vals, vecs, s, m = res
     g_vals, g_vecs = cotangents
+    split, shown = _split_clusters(vals, g_vals)
+    jax.lax.cond(split, lambda v: jax.debug.callback(_warn_split, v), lambda v: None, shown)
     # The adjoint vectors of the problem normalised as in _solve are those of the original
     # (its bordered matrix is diag(I, 2^e) times the normalised one times diag(I, 2^e)), and
     # the normalised bordered solve is as well scaled at every scale.
@@ -523,7 +550,9 @@ def eigs(
         gradient on large clouds). At a repeated eigenvalue only the sum over the whole
         cluster is differentiable (for the eigenvalues the formula then gives the trace over
         the eigenspace, whatever basis the solver returned; the derivative of one member is
-        not defined and the value returned for it depends on that basis). An eigenvector of
+        not defined and the value returned for it depends on that basis: a ``RuntimeWarning``
+        says so when the loss weighs a numerically repeated eigenvalue's members differently,
+        also under ``jit``, from a host callback). An eigenvector of
         a numerically repeated eigenvalue (relative gap below 1e-10 to another of the ``k``
         in float64, 1.2e-4 in float32)
         raises ``ValueError`` (with ``method="jax-dense"``, which solves densely in JAX, its

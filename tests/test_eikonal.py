@@ -105,6 +105,22 @@ def test_several_sources(ellipsoid):
     assert _guarded_solve._cache_size() == compiled
 
 
+def test_many_sources_give_the_nearest_one(sphere4k):
+    """A ring vertex of one source was fixed at its distance to that source although another
+    source was nearer: with 50 random sources on 4000 sphere points values came out above
+    the nearest source's own map (on 2000 points, twice the exact distance at a point).
+    The planar scheme is monotone, so its map is at most the minimum of the single maps;
+    the circular wave can rise a little where fronts meet."""
+    points, rings, _, _ = sphere4k
+    sources = np.random.default_rng(0).choice(len(points), 50, replace=False)
+    exact = np.min(np.arccos(np.clip(points @ points[sources].T, -1.0, 1.0)), axis=1)
+    for scheme, above in (("planar", 1e-12), ("circular", 0.02)):
+        alone = [np.asarray(lmm.distance(points, rings, int(s), scheme=scheme)) for s in sources]
+        many = np.asarray(lmm.distance(points, rings, sources, scheme=scheme))
+        assert np.max(many - np.min(alone, axis=0)) <= above, scheme
+        assert np.max(np.abs(many - exact)) < 0.06, scheme
+
+
 def test_source_points_on_the_surface(sphere4k, rng):
     points, rings, source, _ = sphere4k
     y = np.array([0.3, 0.2, 1.0]) / np.linalg.norm([0.3, 0.2, 1.0])

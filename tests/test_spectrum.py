@@ -247,10 +247,19 @@ def test_repeated_eigenvalue_cluster_sum_is_differentiable(ico10, rng):
     def cluster(p):
         return jnp.sum(lmm.eigs(p, rings, 4)[0][1:4])
 
-    grad = jax.grad(cluster)(jnp.asarray(points))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a whole cluster: no warning
+        grad = jax.grad(cluster)(jnp.asarray(points))
     assert float(jnp.sum(grad * direction)) == pytest.approx(
         _fd(lambda p: float(cluster(p)), points, direction), rel=1e-5
     )
+    # One member has no derivative: the value returned depends on the solver's basis (it was
+    # returned without a word), eagerly and under jit.
+    member = jax.grad(lambda p, r: lmm.eigs(p, r, 4)[0][2])
+    for grad in (member, jax.jit(member)):
+        with pytest.warns(RuntimeWarning, match=r"weighs the members of a repeated eigenvalue"):
+            grad(jnp.asarray(points), rings)
+            jax.effects_barrier()
 
 
 def test_invariance(ellipsoid, rng):

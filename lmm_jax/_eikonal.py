@@ -417,7 +417,12 @@ def _sources(sources, points, rings: Rings) -> tuple[np.ndarray, jax.Array]:
             f"sources must be integer point indices (an int or a sequence of ints) or source "
             f"points of shape (m, {rings.dim}), got {sources!r} with dtype {arr.dtype}"
         )
-    arr = arr.reshape(-1)
+    if arr.ndim > 1:  # not read as indices: [[0, 0, 1]] is a point in integers
+        raise TypeError(
+            f"sources must be point indices (an int or a 1-D sequence of ints) or source "
+            f"points of floats, shape (m, {rings.dim}); got an integer array of shape "
+            f"{arr.shape}: for points, pass floats (np.asarray(sources, float))"
+        )
     bad = (arr < 0) | (arr >= n_points)
     if bad.any():
         raise ValueError(

@@ -202,10 +202,13 @@ def geodesic_path(
         rings: their rings (for the shape check and the default step).
         distance: ``(N,)`` distance map, e.g. from :func:`distance`; its zeros are the sources
             (unless ``sources`` is given). In the points' units (a distance of gradient 1): the
-            path's rules compare its gradient with 1, so one of other units is refused.
-        start: a point index, or an ``(n,)`` point on (or near) the sampled surface.
+            path's rules compare its gradient with 1, so one in other units is refused (where
+            its median change along the ring edges is not 0.2-2 times their length, against
+            0.6-0.8 for a distance: a map off by a factor of 3 or more).
+        start: a point index, or an ``(n,)`` float point on (or near) the sampled surface
+            (within a mean ring edge ``h``; it is joined to the surface by the first step).
         step: step length along the surface; default half the mean ring edge length ``h``,
-            at least ``h / 1000``.
+            at least ``h / 1000`` and at most ``radius``.
         k: neighbours in the MLS fit of the surface (at least 6 for a quadratic); default
             ``min(12, N)``.
         radius: support of the MLS fit of the distance (a Wendland weight); default ``3 h``.
@@ -238,6 +241,11 @@ def geodesic_path(
         raise ValueError(f"distance must have shape ({rings.n_points},), got {dist.shape}")
     if np.isnan(dist).any():
         raise ValueError("distance contains NaN; compute it from finite points")
+    if (dist < 0).any():
+        raise ValueError(
+            f"distance has {np.count_nonzero(dist < 0)} negative values (the least "
+            f"{dist.min():.3g}): give a distance map, zero at its sources and positive elsewhere"
+        )
     if sources is None:
         ends = pts[dist == 0]
         if len(ends) == 0:
@@ -261,9 +269,11 @@ def geodesic_path(
         current = pts[start_index]
     else:
         current = np.asarray(start)
-        if current.dtype.kind not in "fiu" or current.ndim == 0:
+        # Integers are indices, as in distance's sources: [0, 0, -1] is not a point.
+        if current.dtype.kind != "f" or current.ndim == 0:
             raise TypeError(
-                f"start must be a point index or a point of shape ({rings.dim},), got {start!r}"
+                f"start must be a point index (an int) or a point of shape ({rings.dim},) of "
+                f"floats, got {start!r}"
             )
         current = current.astype(np.float64)
         if current.shape != (rings.dim,) or not np.isfinite(current).all():
@@ -279,6 +289,14 @@ def geodesic_path(
     for name, value in (("step", step), ("radius", radius)):
         if not (np.isfinite(value) and value > 0):
             raise ValueError(f"{name} must be a positive length, got {value!r}")
+    if step > radius:
+        # A step beyond the fits' support left the surface: step=2 on a unit sphere returned
+        # the chord between start and source.
+        raise ValueError(
+            f"step={step:.3g} is above radius={radius:.3g}, the support of the fits that keep "
+            "the path on the surface: give a smaller step (None for the default, half the "
+            "mean ring edge) or a larger radius"
+        )
     if step < _MIN_STEP * edge:
         # step=1e-9 on a unit sphere made a default max_steps of 8e9: it ran for hours.
         raise ValueError(
@@ -289,6 +307,13 @@ def geodesic_path(
         )
     nbrs, nmask = np.asarray(rings.neighbors), np.asarray(rings.neighbor_mask)
     _check_units(pts, dist, nbrs, nmask)
+    if sources is not None:  # the map must start there: within an edge of each source
+        at = dist[cKDTree(pts).query(ends)[1]]
+        if at.max() > edge:
+            raise ValueError(
+                f"distance is {at.max():.3g} at a point of the sources given, more than the mean "
+                f"ring edge {edge:.3g}: pass the sources the map was computed from"
+            )
     # From here on in units of the ring spacing, a power of two near it (exact): in the
     # caller's units the fits' quadratic terms left lstsq's range, and a sphere's path came
     # out 46% long at a scale of 1e8 (0.3% short at 1e-8).

@@ -445,7 +445,7 @@ def test_float32(ellipsoid):
         (np.array([], dtype=int), ValueError, "empty"),
         ([0.5, 2], TypeError, "integer"),
         (True, TypeError, "integer"),
-        (np.array([[0, 700]]), ValueError, "700"),
+        (np.array([[0, 700]]), TypeError, "1-D sequence of ints"),  # [[0, 0, 1]] is a point
     ],
 )
 def test_bad_sources(ellipsoid, sources, error, match):
@@ -516,7 +516,19 @@ def test_bad_path_input(ellipsoid, two_spheres):
     with pytest.raises(ValueError, match="radius"):
         lmm.geodesic_path(points, rings, d, 5, radius=0.0)
     with pytest.raises(ValueError, match="raise radius"):
-        lmm.geodesic_path(points, rings, d, 5, radius=1e-6)
+        lmm.geodesic_path(points, rings, d, 5, step=1e-3, radius=2e-3)
+    # A step beyond the fits returned the chord (step=2 on a unit sphere).
+    with pytest.raises(ValueError, match="step=0.5 is above radius=0.3"):
+        lmm.geodesic_path(points, rings, d, 5, step=0.5, radius=0.3)
+    # Integers are indices, as in distance: an integer array is not a point.
+    with pytest.raises(TypeError, match="a point of shape \\(3,\\) of floats"):
+        lmm.geodesic_path(points, rings, d, np.array([0, 0, -1]))
+    # Not a distance map: negative values (max_steps was refused), or not zero at sources=
+    # (it ran 305 steps into a RuntimeError, or returned a zero-length path).
+    with pytest.raises(ValueError, match="distance has 1 negative values"):
+        lmm.geodesic_path(points, rings, np.where(np.arange(600) == 7, -0.1, d), 5)
+    with pytest.raises(ValueError, match="pass the sources the map was computed from"):
+        lmm.geodesic_path(points, rings, d, 5, sources=int(np.argmax(d)))
     with pytest.raises(RuntimeError, match="max_steps"):
         lmm.geodesic_path(points, rings, d, 5, max_steps=1)
     with pytest.raises(ValueError, match="max_steps must be in"):

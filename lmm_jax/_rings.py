@@ -472,8 +472,8 @@ def _pca_frames(points: np.ndarray, knn: np.ndarray) -> tuple[np.ndarray, np.nda
     """
     n_pts, dim = points.shape
     if dim == 2:  # a planar domain: its own tangent plane
-        flat = np.zeros(n_pts, bool)
-        return np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy(), flat, flat
+        frames = np.broadcast_to(np.eye(2), (n_pts, 2, 2)).copy()
+        return frames, np.zeros(n_pts, bool), np.zeros(n_pts)
 
     coords = np.ascontiguousarray(points.T)
 
@@ -2375,11 +2375,11 @@ def build_rings(
         frames, collinear, thickness = _pca_frames(pts, idx[:, : kp + 1])
         if line and collinear.all():
             raise ValueError("points are collinear: they sample a curve, not a 2-manifold")
-        thick = thickness > _THICK
+    if normals is None:
         # Only where the neighbourhoods are small parts of the cloud: the 6 neighbours of an
         # icosahedron's vertex, a cap of the whole, are 0.51 thick.
         median = np.median(thickness)
-        if normals is None and n_pts >= 8 * (kp + 1) and median > _VOLUME:
+        if n_pts >= 8 * (kp + 1) and median > _VOLUME:
             raise ValueError(
                 f"points do not sample a surface: the {kp} nearest neighbours of half the "
                 f"points spread off their best plane by more than {median:.2f} of their "
@@ -2387,7 +2387,6 @@ def build_rings(
                 "spacing (which adds area: Gaussian noise of the spacing on a unit sphere gave "
                 "2.6 times its area); denoise or smooth the cloud first"
             )
-    if normals is None:
         # With the adaptive K, a point alone beyond a gap is left to the outlier test below,
         # whose error names it (a point 1e5 off a unit sphere has a collinear neighbourhood:
         # the sphere seen from afar); its plane is then arbitrary.
@@ -2486,7 +2485,7 @@ def build_rings(
     # Only rings across a gap below the spacing can agree on a part turned inside out, and the
     # PCA neighbourhoods there are thick (they reach both faces): on a smooth cloud no sample
     # of votes is needed. Given normals measure nothing of the kind: then always checked.
-    check = "check" if normals is not None or thick.any() else "disagree"
+    check = "check" if normals is not None or (thickness > _THICK).any() else "disagree"
     verts, tris, mask, normal, flip, conflict, voted, pattern, checked = assemble(when=check)
     if dim == 3 and normals is None:
         # Passes that use the oriented ring normals. The rebuilt rings can agree on a

@@ -268,13 +268,16 @@ def _repeated_tol(dtype) -> float:
     return max(1e-10, 1e3 * float(np.finfo(dtype).eps))
 
 
+def _repeated_pairs(vals) -> jax.Array:
+    """``(k, k)`` the pairs of distinct eigenvalues that are numerically one."""
+    gaps = jnp.abs(vals[:, None] - vals[None, :]) + jnp.diag(jnp.full(vals.shape, jnp.inf))
+    return gaps <= _repeated_tol(vals.dtype) * jnp.max(jnp.abs(vals))
+
+
 def _split_clusters(vals, g_vals):
     """Whether the cotangents ``g_vals`` weigh the members of a numerically repeated eigenvalue
     differently (each such eigenvalue, NaN elsewhere), where the loss has no derivative."""
-    close = jnp.abs(vals[:, None] - vals[None, :]) <= _repeated_tol(vals.dtype) * jnp.max(
-        jnp.abs(vals)
-    )
-    split = jnp.any(close & (g_vals[:, None] != g_vals[None, :]), axis=1)
+    split = jnp.any(_repeated_pairs(vals) & (g_vals[:, None] != g_vals[None, :]), axis=1)
     return jnp.any(split), jnp.where(split, vals, jnp.nan)
 
 
@@ -339,8 +342,7 @@ def _jax_adjoint(s: RingMatrix, m: RingMatrix, vals, vecs, g_vecs):
     a, mass = s.todense(), m.todense()
     n = a.shape[0]
     mv = mass @ vecs
-    gaps = jnp.abs(vals[:, None] - vals[None, :]) + jnp.diag(jnp.full(vals.shape, jnp.inf))
-    repeated = gaps.min(axis=1) <= _repeated_tol(vals.dtype) * jnp.max(jnp.abs(vals))
+    repeated = jnp.any(_repeated_pairs(vals), axis=1)
 
     def one(args):
         lam, border, g, bad = args

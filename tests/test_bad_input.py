@@ -415,7 +415,7 @@ def test_geodesic_path_argument_types(cloud):
     rings = lmm.build_rings(cloud)
     d = lmm.distance(cloud, rings, 0)
     for start in ("x", [1j, 0, 0]):
-        with pytest.raises(TypeError, match="start must be a point index or a point"):
+        with pytest.raises(TypeError, match=r"start must be a point index \(an int\) or a point"):
             lmm.geodesic_path(cloud, rings, d, start)
     with pytest.raises(TypeError, match="distance must be real"):
         lmm.geodesic_path(cloud, rings, d.astype(complex), 5)

@@ -2272,8 +2272,8 @@ def build_rings(
             across the outside (the other face of a gap thinner than the sampling; see the
             module docstring), and repeat with the new rings until none changes (at most 4
             rounds). Measured on cheburashka: eigenvalues 1..30 within 2.8% of FEM on its mesh
-            instead of 5.2%; the spurious low mode of two unit spheres 0.1 apart 0.048 instead
-            of 0.115. ``False`` skips it.
+            instead of 5.2%; two unit spheres 0.1 apart come out as two components instead of
+            one with a spurious low mode of 0.097. ``False`` skips it.
         allow_isolated: with ``k=None``, outliers are refused: points alone or in groups of
             up to 8, beyond a gap of more than twice the median spacing of their 6 nearest
             points, that no ring but each other's lists. ``True`` keeps them, tied to the rest

@@ -523,12 +523,13 @@ def eigs(
             (0.18%).
         method: ``"dense"`` (SciPy ``eigh``), ``"sparse"`` (SciPy ``eigsh``, shift-invert just
             below zero), ``"jax-dense"`` (a dense generalized ``eigh`` in JAX: no host round
-            trip, so it also runs under ``jax.vmap`` and on accelerators; O(N^3), for small
+            trip, so it batches under ``jax.vmap`` and runs on accelerators; O(N^3), for small
             clouds), ``"jax-lobpcg"`` (block LOBPCG in JAX with a Jacobi-scaled Chebyshev
             preconditioner: only sparse products, QR and small ``eigh``, so no host round trip
-            and it runs under ``jax.vmap`` and on accelerators; lumped mass matrix only,
+            and it batches under ``jax.vmap`` and runs on accelerators; lumped mass matrix only,
             ``k <= N / 3 - 10``; in float32 the eigenvalues come within about 1e-4 of
-            float64's) or ``"auto"``: SciPy dense up to 500 points, sparse above. The SciPy
+            float64's) or ``"auto"``: SciPy dense up to 500 points, sparse above (under
+            ``jax.vmap`` the SciPy methods solve one cloud at a time). The SciPy
             methods solve in float64 whatever the points' dtype (the result is rounded to
             it); the JAX ones in the points' dtype, and ``"jax-dense"`` in float32 has an
             absolute eigenvalue error of about eps32 times the largest eigenvalue, which the

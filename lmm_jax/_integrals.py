@@ -50,7 +50,8 @@ def integrate(
         return _validate.finite_result("integrate", jnp.tensordot(w, f, axes=(0, 0)))
     g = _validate.point_field("g", g, rings.n_points, points.dtype)
     mg = m @ g
-    if f.ndim == mg.ndim and f.shape != mg.shape:
+    # Both with channels: the same ones ((N, 3) against (N, 3, 2) gave an outer product).
+    if f.ndim > 1 and mg.ndim > 1 and f.shape != mg.shape:
         raise ValueError(
             f"f and g must have the same channels when both have them, got {f.shape} and "
             f"{g.shape}; or give one of them the shape (N,)"

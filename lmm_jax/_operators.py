@@ -69,15 +69,21 @@ def divergence(points: jax.Array, rings: Rings, vector_field: jax.Array) -> jax.
     Args:
         points: ``(N, n)`` float.
         rings: from :func:`lmm_jax.build_rings`.
-        vector_field: ``(N, n)`` or ``(N, m, n)`` vectors in R^n at the points; only their
-            components along each triangle count (eq. 6 projects them).
+        vector_field: ``(N, n)`` or ``(N, m, n)`` vectors in R^n at the points. Eq. 6
+            projects the field's differences along each triangle, not the field: a field
+            with a normal component ``V . nu`` adds its curvature term ``(V . nu) div nu``
+            (the unit sphere's outward normal has divergence 2), so project a field onto the
+            tangent planes first for the intrinsic divergence of its tangent part.
 
     Returns:
         ``(N,)`` or ``(N, m)`` in the dtype of ``points``: at each point the area-weighted ring
-        average of the piecewise-linear divergence, positive where the field spreads out
-        (``div grad = laplacian``: on the unit sphere ``divergence(gradient(Y_lm))`` tends to
-        ``-l(l+1) Y_lm``). Padded slots and degenerate triangles add nothing; points with no
-        non-degenerate triangle get zeros. Differentiable in ``points`` and ``vector_field``.
+        average of the piecewise-linear divergence, positive where the field spreads out.
+        Padded slots and degenerate triangles add nothing; points with no non-degenerate
+        triangle get zeros. Differentiable in ``points`` and ``vector_field``. Each ring
+        average converges to first order on regular and random clouds, but their composition
+        ``divergence(gradient(f))`` converges to ``Delta f`` only on regular grids (on the
+        unit sphere within 3% of ``-2z`` on ``icosphere(20)``; on i.i.d. random points its
+        mean error stays 0.25 from 500 to 8000 points): use :func:`laplacian` or the matrices.
     """
     points = _validate.kernel_points(points, rings)
     v = _validate.point_field("vector_field", vector_field, rings.n_points, points.dtype)
@@ -116,6 +122,16 @@ def laplacian(
     point's lumped mass, a third of its ring area, so the result approximates ``Delta f``
     itself. Sign: ``Delta = div grad`` (negative semi-definite; ``Delta Y_lm = -l(l+1) Y_lm``
     on the unit sphere).
+
+    Accuracy: like any cotangent Laplacian over a lumped mass, it converges weakly (in
+    ``integrate(points, rings, g, laplacian(points, rings, f), lumped=True)``, and in the
+    eigenvalues of :func:`lmm_jax.eigs`), but pointwise only where the sampling is regular:
+    on the icosphere the error falls with the spacing except at its 12 five-valent points
+    (15% of ``Delta z`` there at every resolution), and on i.i.d. random points it does not
+    fall (mean error 0.27-0.29 for ``Delta z = -2 z`` from 2000 to 8000 points, with the
+    weak form within 0.3%). At a boundary point (an open ring, ``rings.boundary``) the row
+    holds the natural boundary term, which grows like 1 / spacing (60 for ``f = x`` on a
+    21 x 21 grid of the unit square, against 1e-14 inside): mask those rows.
 
     Args:
         points: ``(N, n)`` float.

@@ -466,8 +466,9 @@ def test_field_shapes_checked(cloud):
         lmm.divergence(cloud, rings, np.ones((300, 2)))
     with pytest.raises(TypeError, match="g must be real"):
         lmm.integrate(cloud, rings, np.ones(300), np.ones(300, complex))
-    with pytest.raises(ValueError, match="f and g must have the same channels"):
-        lmm.integrate(cloud, rings, np.ones((300, 2)), np.ones((300, 3)))
+    for f, g in (((300, 2), (300, 3)), ((300, 3), (300, 3, 2)), ((300, 2, 3), (300, 3))):
+        with pytest.raises(ValueError, match="f and g must have the same channels"):
+            lmm.integrate(cloud, rings, np.ones(f), np.ones(g))  # were outer products
 
 
 def test_symmetrize_checked_before_the_jitted_solvers(cloud):

@@ -307,13 +307,6 @@ def geodesic_path(
         )
     nbrs, nmask = np.asarray(rings.neighbors), np.asarray(rings.neighbor_mask)
     _check_units(pts, dist, nbrs, nmask)
-    if sources is not None:  # the map must start there: within an edge of each source
-        at = dist[cKDTree(pts).query(ends)[1]]
-        if at.max() > edge:
-            raise ValueError(
-                f"distance is {at.max():.3g} at a point of the sources given, more than the mean "
-                f"ring edge {edge:.3g}: pass the sources the map was computed from"
-            )
     # From here on in units of the ring spacing, a power of two near it (exact): in the
     # caller's units the fits' quadratic terms left lstsq's range, and a sphere's path came
     # out 46% long at a scale of 1e8 (0.3% short at 1e-8).
@@ -321,6 +314,13 @@ def geodesic_path(
     pts, dist, current, ends = pts / unit, dist / unit, current / unit, ends / unit
     step, radius, edge = step / unit, radius / unit, edge / unit
     tree, source_tree = cKDTree(pts), cKDTree(ends)
+    if sources is not None:  # the map must start there: within an edge of each source
+        at = dist[tree.query(ends)[1]].max()
+        if at > edge:
+            raise ValueError(
+                f"distance is {at * unit:.3g} at a point of the sources given, more than the "
+                f"mean ring edge {edge * unit:.3g}: pass the sources the map was computed from"
+            )
     unit_normal = _oriented_units(_ring_normals(pts, tri), False) if rings.dim == 3 else None
     reachable = np.isfinite(dist)
     off, nearest_point = tree.query(current, k=1)

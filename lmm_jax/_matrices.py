@@ -270,11 +270,9 @@ def coupled_components(points: jax.Array, rings: Rings, symmetrize: str) -> int:
     coupling left), or when ``points`` are traced and cannot be checked."""
     if symmetrize != "select" or isinstance(points, jax.core.Tracer):
         return rings.n_components
-    s = stiffness_matrix(points, rings, symmetrize)
-    coupled = np.asarray(s.offdiag) != 0
-    rows = np.broadcast_to(np.arange(rings.n_points)[:, None], coupled.shape)[coupled]
-    graph = sp.coo_matrix((np.ones(rows.size), (rows, np.asarray(s.columns)[coupled])))
-    return int(csgraph.connected_components(graph.tocsr(), directed=False)[0])
+    graph = stiffness_matrix(points, rings, symmetrize).to_scipy()
+    graph.eliminate_zeros()  # csgraph counts stored zeros as edges
+    return int(csgraph.connected_components(graph, directed=False)[0])
 
 
 @functools.partial(jax.jit, static_argnames="symmetrize")

@@ -78,10 +78,15 @@ def _row(label: str, text: str) -> None:
     print(f"{label:{_LABEL - 1}s} {text}")
 
 
-def _check_out(path: str | None, allowed: tuple[str, ...], option: str) -> None:
-    """Reject an output file the command could not write, before any long computation."""
+def _check_out(
+    path: str | None, allowed: tuple[str, ...], option: str, source: str | None = None
+) -> None:
+    """Reject an output file the command could not write (or should not: the input file
+    ``source``), before any long computation."""
     if path is None:
         return
+    if source is not None and Path(path).resolve() == Path(source).resolve():
+        raise ValueError(f"{option} {path} is the input file; name another file")
     suffix = Path(path).suffix.lower()
     if suffix not in allowed:
         raise ValueError(
@@ -107,9 +112,9 @@ def _check_plot(path: str | None) -> None:
         raise ImportError(
             'plotting needs the optional dependency matplotlib: pip install "lmm-jax[plot]"'
         ) from err
-    _check_out(
-        path, tuple("." + ext for ext in FigureCanvasBase.get_supported_filetypes()), "--plot"
-    )
+    # PGF needs a LaTeX installation, which failed only after the whole computation.
+    formats = set(FigureCanvasBase.get_supported_filetypes()) - {"pgf"}
+    _check_out(path, tuple("." + ext for ext in sorted(formats)), "--plot")
 
 
 def _write_table(path: str, header: str, index: np.ndarray, values: np.ndarray) -> None:
@@ -178,7 +183,10 @@ def _plot_fields(
         else:
             ax.set_box_aspect(tuple(np.ptp(pts, axis=0) + 1e-12), zoom=1.3)
             ax.set_axis_off()
-    fig.savefig(path, dpi=100)
+    try:
+        fig.savefig(path, dpi=100)
+    except OSError as err:
+        raise OSError(f"--plot {path}: cannot write it ({err.strerror or err})") from err
 
 
 # --------------------------------------------------------------------------------------------
@@ -225,7 +233,7 @@ def _load(
     ``check(N)`` validates options that depend on the number of points, before the rings are
     built, so that a bad option fails fast.
     """
-    from ._io import read_cloud
+    from ._io import TEXT_FORMATS, read_cloud
 
     with progress.step(f"reading {args.file}") as step:
         table, file_normals = read_cloud(args.file)
@@ -267,22 +275,55 @@ def _load(
                 f"{len(coord_cols)} for the coordinates (at least 2 needed); name them with "
                 "--columns"
             )
+    if normal_cols and len(coord_cols) != 3:
+        raise ValueError(
+            f"--normals needs coordinates in R^3, but the coordinates are columns "
+            f"{','.join(map(str, coord_cols))} (R^{len(coord_cols)}): name three with --columns"
+        )
+    if (
+        len(coord_cols) > 3
+        and args.columns is None
+        and Path(args.file).suffix.lower() in (TEXT_FORMATS)
+    ):
+        # Text exports often carry normals, colours or labels after x, y, z.
+        warnings.warn(
+            f"all {len(coord_cols)} columns of {args.file} are read as coordinates (a cloud "
+            f"in R^{len(coord_cols)}); if some are normals, colours or labels, pick the "
+            "coordinates with --columns (e.g. --columns 0,1,2) and normals with --normals",
+            stacklevel=2,
+        )
     points = np.ascontiguousarray(table[:, coord_cols], dtype=_dtype(args))
     if normal_cols:
         normals = table[:, normal_cols]
+    elif normals is not None and args.columns is not None:  # a PLY file's, in x, y, z order
+        if len(coord_cols) != 3:
+            raise ValueError(
+                f"--columns keeps {len(coord_cols)} of the coordinates, but {args.file}'s "
+                "normals are in R^3; keep all three, or add --normals pca"
+            )
+        normals = normals[:, coord_cols]  # reordered with the coordinates
     if check is not None:
         check(points.shape[0])
     return points, _build(points, args, progress, normals)
 
 
 def _check_count(count: int, n_pts: int, method: str = "auto") -> None:
+    from ._spectrum import _DENSE_MAX
+
+    if method == "auto":  # as lmm.eigs resolves it
+        method = "dense" if n_pts <= _DENSE_MAX else "sparse"
     high = n_pts - 2 if method == "sparse" else n_pts - 1  # ARPACK needs k < N - 1
     if not 1 <= count <= high:
         bound = "N - 2" if method == "sparse" else "N - 1"
         raise ValueError(
             f"-k {count} is out of range: the number of eigenpairs must be in [1, {bound}] = "
             f"[1, {high}] for this cloud of N = {n_pts} points"
-            + (" with --method sparse" if method == "sparse" else "")
+            + (
+                f" with --method sparse (auto picks it above {_DENSE_MAX} points; "
+                "--method dense allows N - 1)"
+                if method == "sparse"
+                else ""
+            )
         )
 
 
@@ -423,7 +464,7 @@ def _info(args: argparse.Namespace, progress: _Progress) -> int:
 
 
 def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
-    _check_out(args.out, (".npz", ".csv"), "--out")
+    _check_out(args.out, (".npz", ".csv"), "--out", args.file)
     _check_plot(args.plot)
     points, rings = _load(
         args, progress, lambda n_pts: _check_count(args.count, n_pts, args.method)
@@ -457,11 +498,14 @@ def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
 
 def _save(path: str, progress: _Progress, arrays: dict, header: str, values) -> None:
     """``--out``: all ``arrays`` to .npz, or one row per value (``header``) to .csv."""
-    if Path(path).suffix.lower() == ".npz":
-        with open(path, "wb") as file:  # np.savez would append ".npz" to "out.NPZ"
-            np.savez(file, **arrays)
-    else:
-        _write_table(path, header, np.arange(len(values)), values)
+    try:
+        if Path(path).suffix.lower() == ".npz":
+            with open(path, "wb") as file:  # np.savez would append ".npz" to "out.NPZ"
+                np.savez(file, **arrays)
+        else:
+            _write_table(path, header, np.arange(len(values)), values)
+    except OSError as err:  # e.g. a full disk: the error alone does not name the file
+        raise OSError(f"--out {path}: cannot write it ({err.strerror or err})") from err
     progress.say(f"wrote {path}")
 
 
@@ -477,7 +521,7 @@ def _check_sources(sources: list[int], n_pts: int) -> None:
 def _distance(args: argparse.Namespace, progress: _Progress) -> int:
     import lmm_jax as lmm
 
-    _check_out(args.out, (".npz", ".csv"), "--out")
+    _check_out(args.out, (".npz", ".csv"), "--out", args.file)
     _check_plot(args.plot)
     sources = sorted(set(args.source))
     points, rings = _load(args, progress, lambda n_pts: _check_sources(sources, n_pts))
@@ -704,7 +748,8 @@ def _parser() -> argparse.ArgumentParser:
         formatter_class=formatter,
         help="the smallest Laplace-Beltrami eigenvalues (and eigenvectors) of a cloud",
         description="The K smallest eigenpairs of S v = lambda M v (the paper's eq. 26), "
-        "ascending; eigenvalues are printed to stdout, one per line. Surfaces with boundary "
+        "ascending; eigenvalues are printed to stdout as 'index value' rows after two '#' "
+        "lines. Surfaces with boundary "
         "get the natural (Neumann) condition.\n\n" + _FORMATS_HELP,
     )
     spectrum.add_argument(
@@ -713,7 +758,7 @@ def _parser() -> argparse.ArgumentParser:
         type=_positive_int,
         default=10,
         metavar="K",
-        help="number of eigenpairs, 1 <= K < N (default 10)",
+        help="number of eigenpairs, 1 <= K < N, and K < N - 1 with the sparse solver (default 10)",
     )
     spectrum.add_argument(
         "--out",
@@ -795,13 +840,15 @@ def _use_compilation_cache(jax) -> None:
     has compiled anything, JAX keeps its first cache setting, so this is done only for a
     process of the command's own (:func:`console`), never for a caller's.
     """
-    if jax.config.jax_compilation_cache_dir is not None:  # e.g. JAX_COMPILATION_CACHE_DIR
-        return
-    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
-    folder = Path(base, "lmm-jax", "xla")
-    _trim_cache(folder, _CACHE_BYTES)
-    jax.config.update("jax_compilation_cache_dir", str(folder))
-    # The kernels compile in 0.01-1 s each, below JAX's default threshold of 1 s.
+    if jax.config.jax_compilation_cache_dir is None:  # else the user's, e.g. from the environment
+        base = os.environ.get("XDG_CACHE_HOME", "")
+        if not os.path.isabs(base):  # unset, or relative, which the XDG spec says to ignore
+            base = os.path.join(os.path.expanduser("~"), ".cache")
+        folder = Path(base, "lmm-jax", "xla")
+        _trim_cache(folder, _CACHE_BYTES)
+        jax.config.update("jax_compilation_cache_dir", str(folder))
+    # The kernels compile in 0.01-1 s each, below JAX's default threshold of 1 s (with which
+    # a cache named by JAX_COMPILATION_CACHE_DIR kept one kernel of the demo's).
     jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)
 
 
@@ -840,6 +887,8 @@ def main(argv: list[str] | None = None, *, compilation_cache: bool = False) -> i
 
     if compilation_cache and args.cache:
         _use_compilation_cache(jax)
+    elif compilation_cache:  # --no-cache: not even a cache the environment names
+        jax.config.update("jax_enable_compilation_cache", False)
     progress = _Progress(args.quiet)
     previous_x64 = bool(jax.config.jax_enable_x64)
     jax.config.update("jax_enable_x64", args.x64)

@@ -115,9 +115,15 @@ def _read_npy(path: Path) -> np.ndarray:
     try:
         # allow_pickle=False: a .npy of points never needs pickled objects, and unpickling a
         # file from elsewhere can run arbitrary code.
-        return np.load(path, allow_pickle=False)
+        arr = np.load(path, allow_pickle=False)
     except (ValueError, OSError, EOFError) as err:
         raise ValueError(f"{path}: not a readable .npy file ({err})") from err
+    if not isinstance(arr, np.ndarray):  # np.load reads by content: an archive under this name
+        arr.close()
+        raise ValueError(
+            f"{path}: a .npz archive (or another zip file), not a .npy array; rename it to .npz"
+        )
+    return arr
 
 
 def _read_npz(path: Path) -> np.ndarray:
@@ -154,17 +160,34 @@ def _read_npz(path: Path) -> np.ndarray:
     )
 
 
-def _first_data_line(path: Path) -> tuple[int, str] | None:
+def _text_lines(path: Path) -> list[str]:
+    """The file's lines, decoded as UTF-8. A byte that is not UTF-8 (a Latin-1 accent in a
+    comment or a header) is replaced, not an error: in a data row it fails to parse anyway,
+    and the error then names that line."""
+    data = path.read_bytes()
+    head = data[:4096]
+    # UTF-16 (a byte-order mark, or text in which every other byte is zero): a stray zero
+    # byte is left to the line-by-line message.
+    if head[:2] in (b"\xff\xfe", b"\xfe\xff") or head.count(0) > len(head) // 4:
+        raise ValueError(
+            f"{path}: the file looks UTF-16, not a text table in UTF-8 or ASCII; save it as "
+            "UTF-8"
+        )
+    return data.decode(_TEXT_ENCODING, errors="replace").splitlines()
+
+
+def _first_data_line(lines: list[str]) -> tuple[int, str] | None:
     """The (0-based) number and text of the first line that is neither blank nor a comment."""
-    with open(path, encoding=_TEXT_ENCODING, errors="replace") as fh:
-        for number, line in enumerate(fh):
-            text = line.split("#", 1)[0].strip()
-            if text:
-                return number, text
+    for number, line in enumerate(lines):
+        text = line.split("#", 1)[0].strip()
+        if text:
+            return number, text
     return None
 
 
 def _is_number(field: str) -> bool:
+    if "_" in field:  # float() reads "1_0" as 10, NumPy's parser refuses it
+        return False
     try:
         float(field)
     except ValueError:
@@ -177,7 +200,8 @@ def _is_numeric_row(text: str, delimiter: str | None) -> bool:
 
 
 def _read_text(path: Path) -> np.ndarray:
-    first = _first_data_line(path)
+    lines = _text_lines(path)
+    first = _first_data_line(lines)
     if first is None:
         raise ValueError(f"{path}: no data (the file is empty or holds only comments)")
     number, text = first
@@ -193,45 +217,38 @@ def _read_text(path: Path) -> np.ndarray:
         with warnings.catch_warnings():  # "input contained no data": said below instead
             warnings.simplefilter("ignore", UserWarning)
             arr = np.loadtxt(
-                path,
-                delimiter=delimiter,
-                skiprows=skip,
-                comments="#",
-                ndmin=2,
-                dtype=np.float64,
-                encoding=_TEXT_ENCODING,
+                lines[skip:], delimiter=delimiter, comments="#", ndmin=2, dtype=np.float64
             )
     except ValueError as err:
         # numpy counts rows after the skipped ones and not always from the same origin; name
         # the file's own line number instead, found by a second pass on this error path only.
         raise ValueError(
-            f"{path}: not a numeric table: {_first_bad_line(path, skip, delimiter) or err}"
+            f"{path}: not a numeric table: {_first_bad_line(lines, skip, delimiter) or err}"
         ) from err
     if arr.size == 0:
         raise ValueError(f"{path}: no data rows after the header line")
     return arr
 
 
-def _first_bad_line(path: Path, skip: int, delimiter: str | None) -> str | None:
+def _first_bad_line(lines: list[str], skip: int, delimiter: str | None) -> str | None:
     """Describe the first line after ``skip`` that is not a numeric row of the expected width."""
     width = None
-    with open(path, encoding=_TEXT_ENCODING, errors="replace") as fh:
-        for number, line in enumerate(fh):
-            text = line.split("#", 1)[0].strip()
-            if number < skip or not text:
-                continue
-            fields = text.split(delimiter)
-            if not _is_numeric_row(text, delimiter):
-                shown = f"line {number + 1} is not numeric: {line.strip()[:60]!r}"
-                if any(not c.isprintable() and not c.isspace() for c in text):
-                    return shown + " (it holds control characters: is the file binary?)"
-                if delimiter and any(not f.strip() for f in fields):
-                    return shown + " (an empty field: a trailing or doubled comma?)"
-                return shown
-            if width is None:
-                width = len(fields)
-            elif len(fields) != width:
-                return f"line {number + 1} has {len(fields)} columns, earlier lines {width}"
+    for number, line in enumerate(lines):
+        text = line.split("#", 1)[0].strip()
+        if number < skip or not text:
+            continue
+        fields = text.split(delimiter)
+        if not _is_numeric_row(text, delimiter):
+            shown = f"line {number + 1} is not numeric: {line.strip()[:60]!r}"
+            if any(not c.isprintable() and not c.isspace() for c in text):
+                return shown + " (it holds control characters: is the file binary?)"
+            if delimiter and any(not f.strip() for f in fields):
+                return shown + " (an empty field: a trailing or doubled comma?)"
+            return shown
+        if width is None:
+            width = len(fields)
+        elif len(fields) != width:
+            return f"line {number + 1} has {len(fields)} columns, earlier lines {width}"
     return None
 
 
@@ -263,9 +280,11 @@ def _ply_header(path: Path, data: bytes) -> tuple[str | None, list[_PlyElement],
     """The byte order (``None`` for ASCII), the elements and the offset of the body."""
     if not data.startswith(b"ply"):
         raise ValueError(f"{path}: not a PLY file (it does not start with 'ply')")
-    end = data.find(b"end_header", 0, _HEADER_BYTES)
-    if end < 0:
+    # The line "end_header", not the word (which a comment line can hold).
+    end_line = re.search(rb"^end_header[ \t]*\r?$", data[:_HEADER_BYTES], re.MULTILINE)
+    if end_line is None:
         raise ValueError(f"{path}: the PLY header has no end_header line (truncated file?)")
+    end = end_line.start()
     body = data.find(b"\n", end) + 1 or len(data)
     order, elements = "unset", []
     for line in data[:end].decode("ascii", "replace").splitlines()[1:]:
@@ -320,7 +339,7 @@ def _read_ply(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     if order is None:
         table = _ply_text_vertices(path, data[body:], elements, before, vertex)
     else:
-        table = _ply_binary_vertices(path, data, body, order, before, vertex)
+        table = _ply_binary_vertices(path, data, body, order, elements, vertex)
     table = table[:, columns].astype(np.float64)
     return table[:, :3], (table[:, 3:] if normal else None)
 
@@ -341,7 +360,11 @@ def _ply_text_vertices(path, body: bytes, elements, before, vertex) -> np.ndarra
     if all(p[2] is None for p in vertex.properties):
         with contextlib.suppress(ValueError):  # then the loop below names the line
             values = np.array(b" ".join(rows).split(), dtype=np.float64)
-            if values.size == vertex.count * width:
+            # Every line, not just the total: a value too many on one line and one too few on
+            # a later one shifted every row between them.
+            if values.size == vertex.count * width and all(
+                len(row.split()) == width for row in rows
+            ):
                 return values.reshape(vertex.count, width)
     out = np.full((vertex.count, width), np.nan)  # a list property's column stays NaN
     for number, line in enumerate(rows):
@@ -361,31 +384,44 @@ def _ply_text_vertices(path, body: bytes, elements, before, vertex) -> np.ndarra
     return out
 
 
-def _ply_binary_vertices(path, data: bytes, offset: int, order: str, before, vertex):
-    for element in before:  # faces or other elements ahead of the vertices
-        offset = _ply_items(path, data, offset, order, element)[1]
-    return _ply_items(path, data, offset, order, vertex)[0]
+def _ply_binary_vertices(path, data: bytes, offset: int, order: str, elements, vertex):
+    # Every element is read, those after the vertices too: only where the data ends can tell
+    # a header that declares too few vertices (the rest were dropped without a word).
+    for element in elements:
+        table, offset = _ply_items(path, data, offset, order, element)
+        if element is vertex:
+            vertices = table
+    if data[offset:].strip():
+        raise ValueError(
+            f"{path}: {len(data) - offset} bytes follow the elements the header declares "
+            f"({vertex.count} vertices); fix the counts in the header"
+        )
+    return vertices
 
 
 def _ply_items(path, data: bytes, offset: int, order: str, element):
     """The scalar properties of a binary element's items, ``(count, properties)`` (NaN in the
     columns of list properties), and the offset after them."""
     props = element.properties
-    if all(p[2] is None for p in props):  # records of one size: all at once
-        record = np.dtype([(name, order + code) for name, code, _ in props])
+    record = _ply_record(data, offset, order, props) if element.count else None
+    if record is not None:  # records of one size (lists as long as the first item's): at once
         readable = max(len(data) - offset, 0) // max(record.itemsize, 1)
-        if readable < element.count:
+        if readable < element.count and all(p[2] is None for p in props):
             noun = "vertices" if element.name == "vertex" else f"{element.name} elements"
             raise ValueError(
                 f"{path}: the header declares {element.count} {noun}, but the file holds "
                 f"{readable} readable {noun}; fix the counts in the header (or the file is "
                 "truncated)"
             )
-        items = np.frombuffer(data, record, element.count, offset)
-        table = np.zeros((element.count, len(props)))
-        for column, name in enumerate(record.names):
-            table[:, column] = items[name]
-        return table, offset + element.count * record.itemsize
+        items = np.frombuffer(data, record, min(readable, element.count), offset)
+        lists = [name for name, _, count_type in props if count_type is not None]
+        same = all(np.all(items[f"{name} length"] == record[name].shape[0]) for name in lists)
+        if readable >= element.count and same:
+            table = np.full((element.count, len(props)), np.nan)
+            for column, (name, _, count_type) in enumerate(props):
+                if count_type is None:
+                    table[:, column] = items[name]
+            return table, offset + element.count * record.itemsize
     out = np.full((element.count, len(props)), np.nan)
     try:
         for item in range(element.count):  # item by item: a list's length is in the data
@@ -404,6 +440,25 @@ def _ply_items(path, data: bytes, offset: int, order: str, element):
             f"{element.count} declared); fix the counts in the header (or the file is truncated)"
         ) from None
     return out, offset
+
+
+def _ply_record(data: bytes, offset: int, order: str, props) -> np.dtype | None:
+    """The record type of an element's items if every list is as long as in the first item
+    (triangles, say), ``None`` if the first item is not in the data."""
+    fields = []
+    for name, code, count_type in props:
+        if count_type is None:
+            fields.append((name, order + code))
+            offset += np.dtype(code).itemsize
+            continue
+        if offset + np.dtype(count_type).itemsize > len(data):
+            return None
+        n = int(np.frombuffer(data, order + count_type, 1, offset)[0])
+        if n < 0:
+            return None
+        fields += [(f"{name} length", order + count_type), (name, order + code, (n,))]
+        offset += np.dtype(count_type).itemsize + n * np.dtype(code).itemsize
+    return np.dtype(fields)
 
 
 def _off_counts(path: Path) -> tuple[int, int]:

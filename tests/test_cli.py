@@ -208,6 +208,40 @@ def test_info_uses_ply_normals(tmp_path, capsys):
     assert value(out, "area") == pytest.approx(pca, rel=1e-9)
     code, out, err = run(capsys, "info", path, "--normals", "3,4,5")
     assert code == 2 and "a PLY file's normals are its vertex properties nx, ny, nz" in err
+    # --columns reorders the normals with the coordinates: they were kept in x, y, z order,
+    # and the area came out 7.46 against 4.49 with --columns 2,1,0.
+    code, out, err = run(capsys, "info", path, "--columns", "2,1,0")
+    assert code == 0, err
+    swapped = points[:, ::-1]
+    expected = float(lmm.area(swapped, lmm.build_rings(swapped, normals=normals[:, ::-1])))
+    assert value(out, "area") == pytest.approx(expected, rel=1e-9)
+    assert value(out, "area") == pytest.approx(with_normals, rel=1e-6)
+    code, out, err = run(capsys, "info", path, "--columns", "0,1")
+    assert code == 2 and "normals are in R^3" in err and "--normals pca" in err
+
+
+def test_read_text_and_ply_oddities(sphere, tmp_path):
+    points, faces = sphere[:2]
+    rows = "".join(f"{x:.17g} {y:.17g} {z:.17g}\n" for x, y, z in points)
+    # A Latin-1 byte in a comment or a header line rejected the whole file (strict UTF-8).
+    path = tmp_path / "scan.xyz"
+    path.write_bytes("# Température\nx y z\n".encode("latin-1") + rows.encode())
+    np.testing.assert_array_equal(read_points(path), points)
+    # A comment holding the word end_header ended the header there.
+    vertex = [("vertex", [(c, "double") for c in "xyz"], points)]
+    data = _ply_bytes("binary_little_endian", vertex)
+    path = tmp_path / "scan.ply"
+    path.write_bytes(data.replace(b"obj_info none", b"comment see end_header below"))
+    np.testing.assert_array_equal(read_points(path), points)
+    # Faces after the vertices are read (all at once where every face has three corners, item
+    # by item otherwise) so that the data's end can confirm the vertex count.
+    for polygons in (faces.tolist(), [f + [f[0]] * (i % 2) for i, f in enumerate(faces.tolist())]):
+        face = ("face", [("vertex_indices", ("list", "uchar", "int"))], [[f] for f in polygons])
+        path.write_bytes(_ply_bytes("binary_big_endian", vertex + [face]))
+        np.testing.assert_array_equal(read_points(path), points)
+        path.write_bytes(_ply_bytes("binary_big_endian", vertex + [face])[:-1])
+        with pytest.raises(ValueError, match="ends within its face element"):
+            read_points(path)
 
 
 def test_read_points_npy_and_integer_arrays(tmp_path):
@@ -641,6 +675,37 @@ def _bad_files(tmp_path, points):
             np.save(file, points)
 
     add("array.npz", ["a .npy array, not a .npz archive", "rename"], save_npy)
+
+    # It gave a traceback (np.load returns an archive, which was taken for an array).
+    def save_npz(path):
+        with path.open("wb") as file:
+            np.savez(file, points=points)
+
+    add("archive.npy", ["a .npz archive", "rename it to .npz"], save_npz)
+    add(
+        "utf16.csv",
+        ["looks UTF-16", "save it as UTF-8"],
+        lambda p: p.write_text("".join(f"{x},{y},{z}\n" for x, y, z in points[:9]), "utf-16"),
+    )
+    # A binary PLY whose header declares fewer vertices than it holds: the rest were dropped
+    # without a word (300 of 362 points, area 11.7 against 12.5).
+    add(
+        "fewer.ply",
+        ["bytes follow the elements the header declares (3 vertices)", "fix the counts"],
+        lambda p: p.write_bytes(
+            (ply.format("binary_little_endian", 3) + "end_header\n").encode()
+            + points[:5].astype("<f4").tobytes()
+        ),
+    )
+    # A value too many on one line and one too few on a later one: the totals agree, and
+    # every row between them was shifted.
+    add(
+        "shifted.ply",
+        ["PLY vertex 1 is not 3 numeric properties"],
+        lambda p: p.write_text(
+            ply.format("ascii", 5) + "end_header\n0 0 1\n0 1 0 7\n1 0 0\n0 0\n0 0 -1\n"
+        ),
+    )
     add(
         "text.npz",
         ["no array named 'points'", "readme.txt (not an array)"],

@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import functools
 import numbers
+import warnings
 from typing import NamedTuple
 
 import jax
@@ -120,9 +121,10 @@ def _circular(dj, dk, a, h, length):
 _SCHEMES = {"circular": _circular, "planar": _planar}
 
 
-def _updates(g: _Edges, values: jax.Array, rows, scheme: str, known=None) -> jax.Array:
+def _updates(g: _Edges, values: jax.Array, rows, scheme: str, known=None, upwind=False):
     """Triangle updates of the points ``rows`` from ``values`` (``inf`` = unknown, as are values
-    where the optional mask ``known`` is false), one per ring triangle, ``rows.shape + (T,)``."""
+    where the optional mask ``known`` is false), one per ring triangle, ``rows.shape + (T,)``;
+    with ``upwind``, also the largest of the values each update comes from."""
     j, k = g.j[rows], g.k[rows]
     dj, dk = values[j], values[k]
     if known is not None:  # gathered, so fast marching costs O(ring) per point, not O(N)
@@ -145,7 +147,12 @@ def _updates(g: _Edges, values: jax.Array, rows, scheme: str, known=None) -> jax
     one = jnp.where(fj, edge_j, edge_k)
     # A triangle whose opposite edge has collapsed (j and k coincide) still has its edge
     # updates: a point whose whole ring was moved onto one place stayed at inf without them.
-    return jnp.where(g.real[rows] & (fj | fk), jnp.where(both, tri, one), jnp.inf)
+    out = jnp.where(g.real[rows] & (fj | fk), jnp.where(both, tri, one), jnp.inf)
+    if not upwind:
+        return out
+    by_j = fj & ~(fk & (edge_k < edge_j))
+    source = jnp.where(both & (tri < edges), upper, jnp.where(by_j, dj, dk))
+    return out, jnp.where(jnp.isfinite(out), source, jnp.inf)
 
 
 def _relax(g: _Edges, d: jax.Array, fixed: jax.Array, rows, scheme: str) -> jax.Array:
@@ -359,8 +366,15 @@ def _adjoint(scheme, points, rings, marked, targets, d, g_d):
     fixed, seed = _seeds(points, rings, marked, targets)
     # The active branch of every point at the solution: its seed, a function of the points
     # alone (0 at the fixed sources), or its best triangle; unreachable points are constants.
-    updates = _updates(_edges(points, rings), d, rows, scheme)
-    best = jnp.argmin(updates, axis=-1)
+    geo = _edges(points, rings)
+    updates, upwind = _updates(geo, d, rows, scheme, upwind=True)
+    # Of the updates that give d (to the solver's tolerance), the one from the smallest
+    # values. A clamped update equals the value it comes from, so where two neighbours share
+    # a value each one's update from the other ties with its own; picked for both, it made a
+    # cycle of the upwind graph, which the Neumann series below never left (50 sources on
+    # 4000 sphere points: n iterations, and gradients of the wrong sign at 21 coordinates).
+    low = jnp.min(updates, axis=-1, keepdims=True)
+    best = jnp.argmin(jnp.where(updates <= low + _tolerance(geo), upwind, jnp.inf), axis=-1)
     by_seed = fixed | (seed <= jnp.min(updates, axis=-1))
     reached = jnp.isfinite(d)
     live = ~by_seed & reached
@@ -384,8 +398,20 @@ def _adjoint(scheme, points, rings, marked, targets, d, g_d):
         scale = jnp.maximum(jnp.max(jnp.abs(new)), jnp.finfo(d.dtype).tiny)
         return new, jnp.max(jnp.abs(new - lam)) > tol * scale, it + 1
 
-    lam, _, _ = jax.lax.while_loop(lambda s: s[1] & (s[2] < n + 1), body, (rhs, True, 0))
+    lam, going, _ = jax.lax.while_loop(lambda s: s[1] & (s[2] < n + 1), body, (rhs, True, 0))
+    # More than n steps: a cycle in the upwind graph (a bug), so say so rather than return a
+    # gradient that is silently wrong.
+    jax.lax.cond(going, lambda: jax.debug.callback(_warn_unconverged, n), lambda: None)
     return pullback(lam)[1]
+
+
+def _warn_unconverged(n) -> None:
+    warnings.warn(
+        f"the gradient of distance did not converge in {int(n) + 1} steps (a cycle in the "
+        "upwind graph); it is unreliable, please report this cloud",
+        RuntimeWarning,
+        stacklevel=2,
+    )
 
 
 _distance.defvjp(_distance_fwd, _distance_bwd)

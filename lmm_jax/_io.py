@@ -170,8 +170,7 @@ def _text_lines(path: Path) -> list[str]:
     # byte is left to the line-by-line message.
     if head[:2] in (b"\xff\xfe", b"\xfe\xff") or head.count(0) > len(head) // 4:
         raise ValueError(
-            f"{path}: the file looks UTF-16, not a text table in UTF-8 or ASCII; save it as "
-            "UTF-8"
+            f"{path}: the file looks UTF-16, not a text table in UTF-8 or ASCII; save it as UTF-8"
         )
     return data.decode(_TEXT_ENCODING, errors="replace").splitlines()
 

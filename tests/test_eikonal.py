@@ -1,6 +1,8 @@
 """Eikonal distances (eq. 27) and geodesic paths (eq. 28): accuracy against exact distances and
 the paper's Table 2, gradients against central differences, invariances, bad input."""
 
+import warnings
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -359,6 +361,31 @@ def test_gradient_matches_central_differences(ellipsoid, rng, scheme):
     h = 1e-5
     fd = (fun(x + h * direction) - fun(x - h * direction)) / (2 * h)
     assert abs(float(jnp.sum(grad * direction)) - float(fd)) <= 1e-4 * abs(float(fd))
+
+
+def test_gradient_with_many_sources_matches_central_differences():
+    """Where fronts meet, neighbours share values and each one's clamped update from the other
+    ties with its own. The adjoint picked those for both: a cycle of the upwind graph that its
+    Neumann series never left (4000 iterations here, 100k and 3 minutes at 100k points), and
+    the gradient came out of the wrong sign at 21 coordinates (at point 544: 3.97 against
+    -3.29 by central differences)."""
+    points = np.asarray(lmm.random_sphere(4000, seed=3))
+    rings = lmm.build_rings(points)
+    weights = np.random.default_rng(0).uniform(0.5, 1.5, len(points))
+
+    def fun(p):
+        return jnp.sum(weights * lmm.distance(p, rings, list(range(0, 4000, 80))))
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the adjoint's warning that it did not converge
+        grad = np.asarray(jax.grad(fun)(jnp.asarray(points)))
+    h = 1e-6
+    for i in (544, 2160, 960):  # the worst of the old gradient, and the two largest
+        for c in range(3):
+            step = np.zeros_like(points)
+            step[i, c] = h
+            fd = (fun(points + step) - fun(points - step)) / (2 * h)
+            assert grad[i, c] == pytest.approx(float(fd), rel=1e-6, abs=1e-6), (i, c)
 
 
 def test_gradient_is_finite_everywhere_including_sources(ellipsoid):

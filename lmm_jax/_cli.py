@@ -414,6 +414,8 @@ def _info(args: argparse.Namespace, progress: _Progress) -> int:
     import lmm_jax as lmm
 
     points, rings = _load(args, progress)
+    with progress.step("area"):  # first: a cloud the kernels refuse fails before any report
+        area = float(lmm.area(points, rings))
     n_pts, dim = points.shape
     _row("file", str(args.file))
     _row("points", f"{n_pts} in R^{dim} ({np.dtype(points.dtype).name})")
@@ -446,8 +448,6 @@ def _info(args: argparse.Namespace, progress: _Progress) -> int:
         + (" (closed surface)" if rings.closed else " (a boundary, or rings that failed)"),
     )
     _row("components", str(rings.n_components))
-    with progress.step("area"):
-        area = float(lmm.area(points, rings))
     _row("area", f"{area:.10g}")
     if dim != 3:
         _row("volume", f"not computed: the points are in R^{dim}, volume needs R^3")
@@ -599,7 +599,7 @@ _FORMATS_HELP = (
     "(the array 'points', or the only 2-D one), .xyz/.txt/.csv (numeric columns, whitespace or "
     "comma separated, '#' comments, an optional header line), the vertices of a .ply file "
     "(ASCII or binary: x, y, z and, where it has them, the normals nx, ny, nz), or of a mesh in "
-    '.obj or .off (these need meshio: pip install "lmm-jax[io]").'
+    ".obj or .off."
 )
 
 
@@ -683,7 +683,8 @@ def _parser() -> argparse.ArgumentParser:
         metavar="I,J,...",
         help="use only these columns of the file as coordinates (0-based), e.g. 0,1,2 for an "
         ".xyz file that also holds normals or colours; default: all columns, less those of "
-        "--normals",
+        "--normals; negative numbers count from the last column, written with '=' "
+        "(--columns=-3,-2,-1), as argparse takes a word that starts with '-' for an option",
     )
     from_file.add_argument(
         "--normals",

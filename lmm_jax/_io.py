@@ -11,25 +11,24 @@ normals), pick the reader from the file name's extension:
   byte-order mark;
 - ``.ply`` (ASCII, binary little- and big-endian): the ``x``, ``y``, ``z`` properties of the
   ``vertex`` element, in whatever order and among whatever other properties the file has, and
-  its normals when it has all three of ``nx``, ``ny``, ``nz`` (or ``normal_x``, ...). Read here,
-  not with ``meshio``, which failed on files whose properties were not in x, y, z order and
-  dropped the normals.
-- ``.obj``, ``.off``: the vertices of a mesh, read with ``meshio`` (the optional extra ``io``:
-  ``pip install "lmm-jax[io]"``). Of an OBJ ``v`` line, x, y and z are taken (a fourth value is
-  a weight, or three more a colour).
+  its normals when it has all three of ``nx``, ``ny``, ``nz`` (or ``normal_x``, ...);
+- ``.obj``: the ``v`` lines, x, y and z of each (a fourth value is a weight, three more a
+  colour);
+- ``.off`` (also ``COFF``, ``NOFF``, ``STOFF`` ...): the vertex lines, x, y and z of each.
 
-Faces are ignored: the local mesh method builds its own connectivity from the points. The
-element counts of a PLY or OFF header must match the data.
+The mesh formats are read here, not with ``meshio``, which took the first three PLY properties
+for x, y, z and dropped the normals, and refused OFF files with comments among the vertices,
+quads or face colours, and OBJ files whose ``v`` lines differ in length. Faces are ignored:
+the local mesh method builds its own connectivity from the points. The element counts of a
+PLY or OFF header must match the data.
 
-Every failure raises ``FileNotFoundError`` (no such file), ``ImportError`` (``meshio`` missing) or
-``ValueError`` (unknown extension, unreadable or non-numeric content), with a message that names
-the file and the fix.
+Every failure raises ``FileNotFoundError`` (no such file) or ``ValueError`` (unknown
+extension, unreadable or non-numeric content), with a message that names the file and the fix.
 """
 
 from __future__ import annotations
 
 import contextlib
-import io
 import os
 import re
 import warnings
@@ -43,9 +42,7 @@ __all__ = ["read_cloud", "read_points", "ARRAY_FORMATS", "TEXT_FORMATS", "MESH_F
 
 ARRAY_FORMATS = (".npy", ".npz")
 TEXT_FORMATS = (".xyz", ".txt", ".csv")
-# Extension -> meshio's file_format name. Passing it explicitly keeps meshio from guessing.
-_MESHIO_FORMAT = {".obj": "obj", ".off": "off"}
-MESH_FORMATS = (".ply", *_MESHIO_FORMAT)
+MESH_FORMATS = (".ply", ".obj", ".off")
 FORMATS = ARRAY_FORMATS + TEXT_FORMATS + MESH_FORMATS
 # Text tables are UTF-8; a byte-order mark (spreadsheet exports) is not part of the first row.
 _TEXT_ENCODING = "utf-8-sig"
@@ -64,7 +61,6 @@ def read_points(path: str | os.PathLike) -> np.ndarray:
 
     Raises:
         FileNotFoundError: ``path`` does not exist or is not a file.
-        ImportError: an OBJ or OFF file was given and ``meshio`` is not installed.
         ValueError: unknown extension, or a file that cannot be read as its format says, or
             whose content is not a 2-D numeric table.
     """
@@ -90,8 +86,10 @@ def read_cloud(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray | None]:
         arr = _read_text(path)
     elif ext == ".ply":
         arr, normals = _read_ply(path)
-    elif ext in _MESHIO_FORMAT:
-        arr = _read_mesh(path, _MESHIO_FORMAT[ext])
+    elif ext == ".obj":
+        arr = _read_obj(path)
+    elif ext == ".off":
+        arr = _read_off(path)
     else:
         raise ValueError(
             f"{path}: unknown file format {ext or '(no extension)'!r}; supported: "
@@ -460,76 +458,74 @@ def _ply_record(data: bytes, offset: int, order: str, props) -> np.dtype | None:
     return np.dtype(fields)
 
 
-def _off_counts(path: Path) -> tuple[int, int]:
-    """The vertices and all elements (vertices and faces) an OFF header declares.
+def _data_lines(path: Path) -> list[tuple[int, bytes]]:
+    """The (1-based) number and text of every line that is not blank once ``#`` comments are
+    cut off."""
+    data = path.read_bytes().removeprefix(b"\xef\xbb\xbf")  # a UTF-8 byte-order mark
+    lines = (ln.split(b"#", 1)[0].strip() for ln in data.splitlines())
+    return [(number, ln) for number, ln in enumerate(lines, 1) if ln]
 
-    Checked before meshio reads the file: meshio 5.3 skips blank lines until it finds the next
-    header line and never checks for the end of the file, so a truncated header made it loop
-    forever, and a count that is not a number made it exit the interpreter.
-    """
-    with open(path, "rb") as fh:
-        head = fh.read(_HEADER_BYTES)
-    lines = [ln.split(b"#", 1)[0].strip() for ln in head.splitlines()]
-    if not head.strip():
+
+def _xyz_rows(path: Path, rows: list[tuple[int, list[bytes]]]) -> np.ndarray:
+    """x, y, z: the first three numbers of each row (more are a weight, a colour, a normal)."""
+    out = np.empty((len(rows), 3))
+    for i, (number, words) in enumerate(rows):
+        try:
+            out[i] = [float(w) for w in words[:3]]
+        except ValueError:
+            shown = b" ".join(words).decode("ascii", "replace")[:60]
+            raise ValueError(
+                f"{path}: line {number}, a vertex, is not x, y, z numbers: {shown!r}"
+            ) from None
+    return out
+
+
+def _read_obj(path: Path) -> np.ndarray:
+    """The ``v x y z`` lines of a Wavefront OBJ file: x, y and z of each (a fourth value is a
+    weight, three more a colour); every other line (faces, normals ``vn``, texture ``vt``,
+    groups, materials) is skipped."""
+    rows = [(number, ln.split()) for number, ln in _data_lines(path) if ln.split()[0] == b"v"]
+    short = next(((number, w) for number, w in rows if len(w) < 4), None)
+    if short is not None:
+        raise ValueError(
+            f"{path}: OBJ vertices need x, y and z, got {len(short[1]) - 1} values on line "
+            f"{short[0]}"
+        )
+    if not rows:
+        raise ValueError(f"{path}: no vertices (no 'v x y z' lines)")
+    return _xyz_rows(path, [(number, w[1:]) for number, w in rows])
+
+
+def _read_off(path: Path) -> np.ndarray:
+    """The vertices of an OFF file (``OFF``, or ``COFF``, ``NOFF``, ``STOFF`` ... with colours,
+    normals or texture coordinates after x, y, z). The counts line must be three integers and
+    the data lines as many as it declares vertices and faces (which are not read)."""
+    lines = _data_lines(path)
+    if not lines:
         raise ValueError(f"{path}: the file is empty")
-    if lines[0] != b"OFF":
-        raise ValueError(f"{path}: not an OFF file (its first line is not 'OFF')")
-    numbers = next((ln.split() for ln in lines[1:] if ln), None)
-    if numbers is None:
+    head = lines[0][1].split()
+    if not re.fullmatch(rb"(ST)?C?N?OFF", head[0]):
+        hint = " (4OFF and nOFF, in other dimensions, are not read)" if b"OFF" in head[0] else ""
+        raise ValueError(f"{path}: not an OFF file (its first line is not 'OFF'){hint}")
+    rest = lines[1:]
+    if len(head) > 1:  # the counts on the header line, as some writers put them
+        rest = [(lines[0][0], b" ".join(head[1:])), *rest]
+    if not rest:
         raise ValueError(
             f"{path}: the OFF file ends before its vertex and face counts (truncated file?)"
         )
+    numbers = rest[0][1].split()
     if len(numbers) != 3 or not all(re.fullmatch(rb"\d+", n) for n in numbers):
         shown = b" ".join(numbers).decode("ascii", "replace")
         raise ValueError(
             f"{path}: the OFF counts line must be three non-negative integers "
             f"(vertices faces edges), got {shown!r}"
         )
-    return int(numbers[0]), int(numbers[0]) + int(numbers[1])
-
-
-def _off_body_lines(path: Path) -> int:
-    """The data lines after the "OFF" line and the counts line (blank and comment lines left
-    out)."""
-    with open(path, "rb") as fh:
-        body = [ln.split(b"#", 1)[0] for ln in fh.read().splitlines()[1:]]
-    body = body[next(i for i, ln in enumerate(body) if ln.strip()) + 1 :]
-    return sum(1 for ln in body if ln.strip())
-
-
-def _read_mesh(path: Path, file_format: str) -> np.ndarray:
-    try:
-        import meshio
-    except ImportError as err:
-        raise ImportError(
-            f"reading {path.suffix} files needs the optional dependency meshio: "
-            'pip install "lmm-jax[io]" (or pip install meshio)'
-        ) from err
-    declared = _off_counts(path) if file_format == "off" else None
-    said = io.StringIO()
-    try:
-        # meshio prints some errors and then raises SystemExit: keep both from the caller.
-        with contextlib.redirect_stdout(said), contextlib.redirect_stderr(said):
-            mesh = meshio.read(path, file_format=file_format)
-    except (Exception, SystemExit) as err:
-        # meshio raises its own ReadError for malformed headers but plain IndexError,
-        # struct.error, UnicodeDecodeError ... for malformed bodies: all mean "unreadable".
-        why = " ".join(said.getvalue().split()) or f"{type(err).__name__}: {err}"
-        raise ValueError(f"{path}: cannot read as {file_format.upper()} ({why})") from err
-    points = np.asarray(mesh.points)
-    if declared is not None:
-        n_vertex, n_elements = declared
-        # meshio reads as many rows as it finds: a count above the data gave fewer points,
-        # and one below took the rest of the vertices for faces, both without a word.
-        n_lines = _off_body_lines(path)
-        if len(points) != n_vertex or n_lines != n_elements:
-            raise ValueError(
-                f"{path}: the header declares {n_vertex} vertices and {n_elements} elements "
-                f"in all, but the file holds {n_lines} data lines; fix the counts in the header"
-            )
-    elif points.ndim == 2 and 0 < points.shape[1] < 3:
-        raise ValueError(f"{path}: OBJ vertices need x, y and z, got {points.shape[1]} values")
-    elif points.ndim == 2 and points.shape[1] > 3:
-        # "v x y z w" (w a weight, 1 by default) or "v x y z r g b" (vertex colours).
-        points = points[:, :3]
-    return points
+    n_vertex, n_face = int(numbers[0]), int(numbers[1])
+    body = rest[1:]
+    if len(body) != n_vertex + n_face:
+        raise ValueError(
+            f"{path}: the header declares {n_vertex} vertices and {n_vertex + n_face} elements "
+            f"in all, but the file holds {len(body)} data lines; fix the counts in the header"
+        )
+    return _xyz_rows(path, [(number, ln.split()) for number, ln in body[:n_vertex]])

@@ -244,6 +244,51 @@ def test_read_text_and_ply_oddities(sphere, tmp_path):
             read_points(path)
 
 
+def test_read_obj_and_off_that_meshio_refused(sphere, tmp_path):
+    points, faces = sphere[:2]
+    rows = [f"{x:.17g} {y:.17g} {z:.17g}" for x, y, z in points]
+    quads = [f"4 {a} {b} {c} {a}" for a, b, c in faces[:4]]
+    cases = {
+        # comments among the vertices, quads and face colours ("unmatched data", "can only
+        # read triangular faces" from meshio)
+        "comments.off": [
+            "OFF",
+            f"{len(rows)} 4 0",
+            "# vertices",
+            *rows[:5],
+            "# more",
+            *rows[5:],
+            *quads,
+        ],
+        "colours.off": [
+            "COFF",
+            f"{len(rows)} 2 0",
+            *(r + " 255 0 0 255" for r in rows),
+            "3 0 1 2 255 0 0",
+            "3 1 2 3 0 255 0",
+        ],
+        "counts_on_header.off": [f"OFF {len(rows)} 0 0", *rows],
+        # v lines of different lengths ("inhomogeneous shape")
+        "mixed.obj": [f"v {r}" + (" 1.0" if i % 2 else " 0.5 0.5 0.5") for i, r in enumerate(rows)]
+        + ["vn 0 0 1", "f 1 2 3"],
+    }
+    for name, lines in cases.items():
+        path = tmp_path / name
+        path.write_text("\n".join(lines) + "\n")
+        np.testing.assert_array_equal(read_points(path), points, err_msg=name)
+    bad = {
+        "faceless.obj": (["f 1 2 3"], "no vertices"),
+        "word.obj": (["v 0 0 1", "v 0 one 0"], "line 2, a vertex, is not x, y, z numbers"),
+        "short.off": (["OFF", "3 0 0", "0 0 1", "0 1", "1 0 0"], "line 4, a vertex"),
+        "four.off": (["4OFF", "1 0 0", "0 0 0 1"], "4OFF and nOFF"),
+    }
+    for name, (lines, words) in bad.items():
+        path = tmp_path / name
+        path.write_text("\n".join(lines) + "\n")
+        with pytest.raises(ValueError, match=words):
+            read_points(path)
+
+
 def test_read_points_npy_and_integer_arrays(tmp_path):
     grid = np.stack(np.meshgrid(np.arange(4), np.arange(3)), -1).reshape(-1, 2)
     with open(tmp_path / "grid.NPY", "wb") as fh:  # np.save would append ".npy" to the name
@@ -482,7 +527,7 @@ def test_help_explains_every_option(capsys):
     text = capsys.readouterr().out
     options = "--count --out --plot --neighbors --gap-pass --no-gap-pass --x64 --no-x64 --quiet"
     options += " --columns --mass --allow-isolated --cache --no-cache"
-    for option in options.split() + ["--symmetrize", "--method", ".ply", "lmm-jax[io]"]:
+    for option in options.split() + ["--symmetrize", "--method", ".ply", ".obj", ".off"]:
         assert option in text, option
     assert main(["distance", "--help"]) == 0
     text = capsys.readouterr().out
@@ -741,13 +786,11 @@ def test_missing_file_and_directory(tmp_path, capsys):
 
 
 def test_optional_dependencies_missing(sphere, tmp_path, capsys, monkeypatch):
-    path = tmp_path / "sphere.off"
-    _write("off", path, *sphere[:2])
     monkeypatch.setitem(sys.modules, "meshio", None)  # makes `import meshio` fail
-    code, _, err = run(capsys, "info", path)
-    assert code == 2 and 'pip install "lmm-jax[io]"' in err
-    np.save(tmp_path / "sphere.npy", sphere[0])  # the other formats do not need it
-    assert main(["info", str(tmp_path / "sphere.npy"), "-q"]) == 0
+    for kind in ("obj", "off", "ply-binary"):  # the mesh formats do not need it
+        path = tmp_path / f"sphere.{FORMATS[kind]}"
+        _write(kind, path, *sphere[:2])
+        assert main(["info", str(path), "-q"]) == 0
     capsys.readouterr()
     for name in ("matplotlib", "matplotlib.backend_bases", "matplotlib.figure"):
         monkeypatch.setitem(sys.modules, name, None)

@@ -400,18 +400,20 @@ def _adjoint(scheme, points, rings, marked, targets, d, g_d):
 
     lam, going, _ = jax.lax.while_loop(lambda s: s[1] & (s[2] < n + 1), body, (rhs, True, 0))
     # More than n steps: a cycle in the upwind graph (a bug), so say so rather than return a
-    # gradient that is silently wrong.
-    jax.lax.cond(going, lambda: jax.debug.callback(_warn_unconverged, n), lambda: None)
-    return pullback(lam)[1]
+    # gradient that is silently wrong. (The flag goes along: under vmap both branches run.)
+    jax.lax.cond(going, lambda: jax.debug.callback(_warn_unconverged, going, n), lambda: None)
+    # NaN in (under jit, where the solve was skipped), NaN out, not the seeds' gradient alone.
+    return jnp.where(jnp.any(jnp.isnan(d)), jnp.nan, pullback(lam)[1])
 
 
-def _warn_unconverged(n) -> None:
-    warnings.warn(
-        f"the gradient of distance did not converge in {int(n) + 1} steps (a cycle in the "
-        "upwind graph); it is unreliable, please report this cloud",
-        RuntimeWarning,
-        stacklevel=2,
-    )
+def _warn_unconverged(going, n) -> None:
+    if np.any(going):
+        warnings.warn(
+            f"the gradient of distance did not converge in {int(n) + 1} steps (a cycle in the "
+            "upwind graph); it is unreliable, please report this cloud",
+            RuntimeWarning,
+            stacklevel=2,
+        )
 
 
 _distance.defvjp(_distance_fwd, _distance_bwd)

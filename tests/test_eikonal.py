@@ -388,6 +388,24 @@ def test_gradient_with_many_sources_matches_central_differences():
             assert grad[i, c] == pytest.approx(float(fd), rel=1e-6, abs=1e-6), (i, c)
 
 
+def test_gradient_under_vmap_is_the_loops_without_warnings(ellipsoid):
+    # Under vmap both branches of the adjoint's convergence check run: its warning must still
+    # look at the flag (it warned on every batch).
+    points, rings = ellipsoid
+    x = jnp.asarray(points)
+    batch = jnp.stack([x, 1.1 * x, x + 0.01 * jnp.asarray(np.sin(points * 7.0))])
+
+    def grad(p):
+        return jax.grad(lambda q: jnp.sum(lmm.distance(q, rings, [0, 300])[::50]))(p)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        batched = np.asarray(jax.vmap(grad)(batch))
+        jax.effects_barrier()
+    loop = np.stack([np.asarray(grad(p)) for p in batch])
+    np.testing.assert_allclose(batched, loop, rtol=1e-12, atol=1e-12)
+
+
 def test_gradient_is_finite_everywhere_including_sources(ellipsoid):
     points, rings = ellipsoid
     grad = jax.grad(lambda p: jnp.sum(lmm.distance(p, rings, [0, 1])))(jnp.asarray(points))
@@ -503,6 +521,9 @@ def test_bad_options_and_points(ellipsoid):
     # Under jit a NaN cannot raise: the result is NaN and the solver does not run.
     out = jax.jit(lambda p: lmm.distance(p, rings, 0))(jnp.asarray(bad))
     assert np.all(np.isnan(out))
+    # And its gradient is NaN too (it was the seeds' gradient: zeros and a few NaN).
+    grad = jax.jit(jax.grad(lambda p: lmm.distance(p, rings, 0)[100]))(jnp.asarray(bad))
+    assert np.all(np.isnan(grad))
 
 
 def test_bad_path_input(ellipsoid, two_spheres):

@@ -522,8 +522,12 @@ def distance(
     Differentiable with respect to ``points`` in reverse mode (``jax.grad``, ``jax.vjp``; a
     custom VJP, so not ``jax.jvp``) by implicit differentiation of the converged equations, with
     finite gradients everywhere, the sources included; ``sources`` and ``rings`` are not
-    differentiated. Works under ``jax.jit`` and compiles once per cloud size and ring widths;
-    each solve is a ``lax.while_loop`` with fixed shapes.
+    differentiated. Where two branches tie exactly (symmetric points of a regular grid, a
+    sphere's antipode) the map has a kink and the gradient is that of one branch, a
+    generalized gradient between the one-sided derivatives, not the central difference (on
+    ``planar_grid(20)`` with 20 sources, -24.8 between -47.7 and -14.3); a jitter of 2% of the
+    spacing removes the ties (agreement to 4e-6). Works under ``jax.jit`` and compiles once
+    per cloud size and ring widths; each solve is a ``lax.while_loop`` with fixed shapes.
     """
     if method not in DISTANCE_METHODS:
         raise ValueError(f"method must be one of {DISTANCE_METHODS}, got {method!r}")

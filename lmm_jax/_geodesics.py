@@ -43,6 +43,7 @@ from __future__ import annotations
 
 import numbers
 
+import jax
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -234,6 +235,11 @@ def geodesic_path(
     pts = _validate.host_points(points, "geodesic_path")
     _validate.check_shape(pts, rings)
     _validate.check_match(pts, rings)
+    if isinstance(distance, jax.core.Tracer):
+        raise TypeError(
+            "geodesic_path runs on the host and cannot be traced: pass a concrete distance map "
+            "(call it outside jax.jit / jax.grad; the path is not differentiable)"
+        )
     dist = np.asarray(distance)
     _validate.check_dtype("distance", dist.dtype, allow_int=True)
     dist = dist.astype(np.float64)

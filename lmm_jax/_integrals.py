@@ -168,7 +168,8 @@ def volume(
 
     Returns:
         A scalar, positive for the outward orientation ``build_rings`` gives; differentiable
-        in ``points``.
+        in ``points``. The orientation is in the rings: points reflected (or turned inside
+        out) under rings built before give minus the volume; rebuild the rings for them.
 
     Raises:
         ValueError: the cloud is not in R^3, or some rings are open (not a closed surface), or

@@ -336,6 +336,8 @@ class Rings:
 
     def stats(self) -> dict:
         """Ring statistics on the host: sizes, K used, boundary, repairs and symmetry."""
+        if isinstance(self.triangle_mask, jax.core.Tracer):
+            raise TypeError("Rings.stats runs on the host: call it outside jax.jit / jax.vmap")
         tri_count = np.asarray(self.triangle_mask).sum(axis=1)
         k = np.asarray(self.k)
         repairs = np.asarray(self.repairs)

@@ -26,7 +26,9 @@ def check_dtype(name: str, dtype: np.dtype, *, allow_int: bool) -> None:
     if np.issubdtype(dtype, np.complexfloating):
         raise TypeError(f"{name} must be real, got complex dtype {dtype}; pass the real part")
     if dtype == np.bool_ or not np.issubdtype(dtype, np.number):
-        raise TypeError(f"{name} must be a real floating array, got dtype {dtype}")
+        raise TypeError(
+            f"{name} must be a real numeric array (float32 or float64), got dtype {dtype}"
+        )
     if not allow_int and not np.issubdtype(dtype, np.floating):
         raise TypeError(
             f"{name} must be floating (float32 or float64) to be differentiated, got {dtype}; "
@@ -181,6 +183,10 @@ def kernel_points(points, rings, ranges=None, label: str = "the {dtype} kernels'
         points = np.asarray(points)
     check_dtype("points", points.dtype, allow_int=False)
     points = native(points)
+    if isinstance(points, np.ndarray):
+        # As JAX will compute: float64 NumPy points are float32 with x64 off, and checked as
+        # float64 they passed ranges whose float32 results were inf, 0 or NaN.
+        points = points.astype(jax.dtypes.canonicalize_dtype(points.dtype), copy=False)
     if points.dtype not in (np.float32, np.float64):
         # float16 would be computed in float16 (and its eps marks good triangles degenerate);
         # long double is no JAX type.
@@ -189,11 +195,14 @@ def kernel_points(points, rings, ranges=None, label: str = "the {dtype} kernels'
             "e.g. points.astype(np.float64)"
         )
     check_shape(points, rings)
-    big = _magnitude(points)
+    value = concrete(points)  # (B, N, n) for a vmapped batch
+    big = None if value is None else _magnitude(value)
     if big is not None and not np.isfinite(big):
+        rows = _bad_rows(np.asarray(value).reshape(-1, *points.shape[1:]))
         raise ValueError(
-            f"points contains NaN or infinite coordinates (rows {_first_bad(_bad_rows(points))});"
-            " the operators need finite coordinates"
+            "points contains NaN or infinite coordinates (rows "
+            f"{_first_bad(rows.reshape(-1, points.shape[0]).any(axis=0))}); the operators need "
+            "finite coordinates"
         )
     # The kernels form products of four coordinates (the Gram determinant); float64 is not
     # rescaled (see _geometry._parts), so beyond these its areas came out inf or exactly 0.
@@ -207,8 +216,9 @@ def kernel_points(points, rings, ranges=None, label: str = "the {dtype} kernels'
             f"rescale the cloud, e.g. points / {big:.3g} (the rings do not depend on scale), "
             "and scale the results back"
         )
-    if big is not None:
-        check_match(points, rings)
+    if big is not None and not isinstance(rings.triangles, jax.core.Tracer):
+        for cloud in value.reshape((-1,) + points.shape):  # each of a vmapped batch
+            check_match(cloud, rings)
     # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
     return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)
 
@@ -262,11 +272,34 @@ def finite_result(name: str, value):
     return value
 
 
+def concrete(a):
+    """The values behind ``a``: ``a`` itself, the primal of a ``jax.grad`` / ``jax.jvp`` tracer
+    or the stacked values of a ``jax.vmap`` one (batch axis first), found without tracing;
+    ``None`` for a value traced by ``jit`` (abstract: it cannot be inspected). The checks on
+    values used to stop at any tracer, so that ``jax.grad(area)`` of points that did not match
+    the rings gave a gradient 30 times too large, and ``vmap(area)`` an area of 447 for 7.9.
+    (The attributes are JAX's own; a tracer without them counts as abstract.)"""
+    while isinstance(a, jax.core.Tracer):
+        if hasattr(a, "primal"):  # JVP and linearize tracers
+            a = a.primal
+        elif hasattr(a, "val") and hasattr(a, "batch_dim"):  # vmap
+            if a.batch_dim is None:
+                a = a.val
+            elif isinstance(a.val, jax.core.Tracer):  # vmap of another transformation
+                return None
+            else:
+                return np.moveaxis(np.asarray(a.val), a.batch_dim, 0)
+        else:
+            return None
+    return a
+
+
 def _magnitude(a) -> float | None:
     """``max |a|`` of a concrete array (NaN if it holds NaN), ``None`` if ``a`` is traced
     (its values cannot be inspected). One reduction, on the host for NumPy arrays (no device
     kernel to compile)."""
-    if isinstance(a, jax.core.Tracer):
+    a = concrete(a)
+    if a is None:
         return None
     if a.size == 0:
         return 0.0
@@ -290,7 +323,8 @@ def native(a):
 
 
 def point_field(name: str, values, n_points: int, dtype, *, finite: bool = True):
-    """A per-point field ``(N, ...)``, promoted to the points' floating dtype; with ``finite``
+    """A per-point field ``(N, ...)``, cast to the points' floating dtype (float32 points make a
+    float64 field float32); with ``finite``
     (where a NaN would give a finite wrong answer, e.g. a solve) concrete NaN/inf refused."""
     if not hasattr(values, "shape") or not hasattr(values, "dtype"):
         values = np.asarray(values)

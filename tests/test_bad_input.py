@@ -366,8 +366,34 @@ def test_rings_used_with_reordered_points(cloud):
     moved = 1e3 * cloud @ np.linalg.qr(np.random.default_rng(2).normal(size=(3, 3)))[0]
     moved += 0.05 * np.random.default_rng(3).normal(size=cloud.shape) * 1e3
     assert float(lmm.area(moved, rings)) > 0
+    # Under jax.grad and jax.vmap the values are there to check: they were not, and the
+    # gradient came out 30 times too large, and a vmapped area 447 for 7.9.
+    for transformed in (
+        jax.grad(lmm.area),
+        lambda p, r: jax.vmap(lmm.area, in_axes=(0, None))(jnp.stack([cloud, p]), r),
+        lambda p, r: jax.grad(lambda q: lmm.distance(q, r, 0)[5])(p),
+    ):
+        with pytest.raises(ValueError, match="points do not match rings"):
+            transformed(jnp.asarray(reordered), rings)
+    bad = cloud.copy()
+    bad[3, 1] = np.nan
+    with pytest.raises(ValueError, match="NaN"):
+        jax.grad(lmm.area)(jnp.asarray(bad), rings)
+    grads = jax.vmap(jax.grad(lmm.area), in_axes=(0, None))(jnp.stack([cloud, moved]), rings)
+    assert bool(jnp.isfinite(grads).all())
     # Under jit the values are not inspected.
     assert np.isfinite(float(jax.jit(lmm.area)(jnp.asarray(reordered), rings)))
+
+
+def test_float64_points_are_checked_as_float32_when_x64_is_off(cloud):
+    # JAX computes float64 NumPy points in float32 then; checked against float64's range they
+    # passed, and the results were inf (area at 1e20), 0 (at 1e-20) or NaN, silently.
+    rings = lmm.build_rings(cloud)
+    with jax.enable_x64(False):
+        for scale in (1e20, 1e-20):
+            with pytest.raises(ValueError, match="float32 kernels' range"):
+                lmm.area(cloud * scale, rings)
+        assert lmm.area(cloud, rings).dtype == jnp.float32
 
 
 def test_rings_of_the_wrong_type(cloud):
@@ -469,6 +495,10 @@ def test_field_shapes_checked(cloud):
     for f, g in (((300, 2), (300, 3)), ((300, 3), (300, 3, 2)), ((300, 2, 3), (300, 3))):
         with pytest.raises(ValueError, match="f and g must have the same channels"):
             lmm.integrate(cloud, rings, np.ones(f), np.ones(g))  # were outer products
+    with pytest.raises(
+        TypeError, match=r"real numeric array \(float32 or float64\), got dtype bfloat16"
+    ):
+        lmm.integrate(cloud, rings, jnp.ones(300, jnp.bfloat16))  # said "a real floating array"
 
 
 def test_symmetrize_checked_before_the_jitted_solvers(cloud):
@@ -528,6 +558,13 @@ def test_degenerate_neighbourhoods(direction, spacing):
 def test_build_rings_cannot_be_traced(cloud):
     with pytest.raises(TypeError, match="cannot be traced"):
         jax.jit(lmm.build_rings)(jnp.asarray(cloud))
+    # Nor the other host steps (they raised JAX's TracerArrayConversionError).
+    rings = lmm.build_rings(cloud)
+    d = lmm.distance(cloud, rings, 0)
+    with pytest.raises(TypeError, match="geodesic_path runs on the host"):
+        jax.jit(lambda q: lmm.geodesic_path(cloud, rings, q, 5))(d)
+    with pytest.raises(TypeError, match="Rings.stats runs on the host"):
+        jax.jit(lambda r: r.stats())(rings)
 
 
 def test_inside_jit_shape_errors_still_raise(cloud):

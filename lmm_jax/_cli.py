@@ -117,6 +117,15 @@ def _check_plot(path: str | None) -> None:
     _check_out(path, tuple("." + ext for ext in sorted(formats)), "--plot")
 
 
+@contextlib.contextmanager
+def _writing(option: str, path: str) -> Iterator[None]:
+    """Name the file in a write error (a full disk's alone does not)."""
+    try:
+        yield
+    except OSError as err:
+        raise OSError(f"{option} {path}: cannot write it ({err.strerror or err})") from err
+
+
 def _write_table(path: str, header: str, index: np.ndarray, values: np.ndarray) -> None:
     """A two-column CSV ``index,value``: integers, then floats to full double precision."""
     table = np.column_stack([index, values])
@@ -183,10 +192,8 @@ def _plot_fields(
         else:
             ax.set_box_aspect(tuple(np.ptp(pts, axis=0) + 1e-12), zoom=1.3)
             ax.set_axis_off()
-    try:
+    with _writing("--plot", path):
         fig.savefig(path, dpi=100)
-    except OSError as err:
-        raise OSError(f"--plot {path}: cannot write it ({err.strerror or err})") from err
 
 
 # --------------------------------------------------------------------------------------------
@@ -283,7 +290,7 @@ def _load(
     if (
         len(coord_cols) > 3
         and args.columns is None
-        and Path(args.file).suffix.lower() in (TEXT_FORMATS)
+        and Path(args.file).suffix.lower() in TEXT_FORMATS
     ):
         # Text exports often carry normals, colours or labels after x, y, z.
         warnings.warn(
@@ -498,14 +505,12 @@ def _spectrum(args: argparse.Namespace, progress: _Progress) -> int:
 
 def _save(path: str, progress: _Progress, arrays: dict, header: str, values) -> None:
     """``--out``: all ``arrays`` to .npz, or one row per value (``header``) to .csv."""
-    try:
+    with _writing("--out", path):
         if Path(path).suffix.lower() == ".npz":
             with open(path, "wb") as file:  # np.savez would append ".npz" to "out.NPZ"
                 np.savez(file, **arrays)
         else:
             _write_table(path, header, np.arange(len(values)), values)
-    except OSError as err:  # e.g. a full disk: the error alone does not name the file
-        raise OSError(f"--out {path}: cannot write it ({err.strerror or err})") from err
     progress.say(f"wrote {path}")
 
 

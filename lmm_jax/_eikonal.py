@@ -375,7 +375,7 @@ def _adjoint(scheme, points, rings, marked, targets, d, g_d):
     # 4000 sphere points: n iterations, and gradients of the wrong sign at 21 coordinates).
     low = jnp.min(updates, axis=-1, keepdims=True)
     best = jnp.argmin(jnp.where(updates <= low + _tolerance(geo), upwind, jnp.inf), axis=-1)
-    by_seed = fixed | (seed <= jnp.min(updates, axis=-1))
+    by_seed = fixed | (seed <= low[:, 0])
     reached = jnp.isfinite(d)
     live = ~by_seed & reached
     d0 = jnp.where(reached, d, 0.0)

@@ -217,7 +217,7 @@ def kernel_points(points, rings, ranges=None, label: str = "the {dtype} kernels'
             "and scale the results back"
         )
     if big is not None and not isinstance(rings.triangles, jax.core.Tracer):
-        for cloud in value.reshape((-1,) + points.shape):  # each of a vmapped batch
+        for cloud in np.asarray(value).reshape((-1,) + points.shape):  # each of a batch
             check_match(cloud, rings)
     # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
     return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)
@@ -324,8 +324,8 @@ def native(a):
 
 def point_field(name: str, values, n_points: int, dtype, *, finite: bool = True):
     """A per-point field ``(N, ...)``, cast to the points' floating dtype (float32 points make a
-    float64 field float32); with ``finite``
-    (where a NaN would give a finite wrong answer, e.g. a solve) concrete NaN/inf refused."""
+    float64 field float32); with ``finite`` (where a NaN would give a finite wrong answer, e.g.
+    a solve) concrete NaN/inf refused."""
     if not hasattr(values, "shape") or not hasattr(values, "dtype"):
         values = np.asarray(values)
     check_dtype(name, values.dtype, allow_int=True)

@@ -799,8 +799,12 @@ def test_optional_dependencies_missing(sphere, tmp_path, capsys, monkeypatch):
     assert out == ""  # refused before computing anything
 
 
-def test_bad_options_exit_2(npy, tmp_path, capsys):
+def test_bad_options_exit_2(npy, sphere, tmp_path, capsys):
     (tmp_path / "dir.npz").mkdir()
+    cloud_npz, big, wide = tmp_path / "cloud.npz", tmp_path / "big.npy", tmp_path / "wide.xyz"
+    np.savez(cloud_npz, points=sphere[0])
+    np.save(big, lmm.random_sphere(600, seed=0))  # "auto" solves it with the sparse solver
+    np.savetxt(wide, np.hstack([sphere[0], sphere[0], np.ones((len(sphere[0]), 1))]))
     cases = [
         (["info", npy, "--neighbors", 400], "--neighbors 400 is out of range", "[3, 361]"),
         (["info", npy, "--neighbors", 2], "--neighbors 2 is out of range", "[3, 361]"),
@@ -822,6 +826,10 @@ def test_bad_options_exit_2(npy, tmp_path, capsys):
         (["info", npy, "--columns", "0,1", "--normals", "1,2,0"], "both name column 0"),
         (["spectrum", npy, "--method", "sparse", "-k", 361], "-k 361", "with --method sparse"),
         (["spectrum", npy, "--out", tmp_path / "dir.npz"], "is a directory", "--out"),
+        (["spectrum", npy, "--plot", tmp_path / "s.pgf"], "unknown output format '.pgf'"),
+        (["distance", cloud_npz, "--source", 0, "--out", cloud_npz], "is the input file"),
+        (["spectrum", big, "-k", 599], "-k 599", "auto picks it above 500 points"),
+        (["info", wide, "--normals", "3,4,5"], "--normals needs coordinates in R^3", "0,1,2,6"),
         (["demo", "--nu", 1], "argument --nu", "at least 2"),
         (["info"], "required", "FILE"),
         (["transmogrify"], "invalid choice", "transmogrify"),
@@ -836,6 +844,17 @@ def test_bad_options_exit_2(npy, tmp_path, capsys):
     # Options that cannot work are refused before the (long) solve, and nothing is written.
     assert "solving" not in run(capsys, "spectrum", npy, "--out", tmp_path / "s.txt")[2]
     assert not (tmp_path / "s.txt").exists()
+
+
+def test_text_table_of_more_columns_warns(sphere, tmp_path, capsys):
+    # x y z nx ny nz read as a cloud in R^6 gave twice the area, without a word.
+    path = tmp_path / "scan.xyz"
+    np.savetxt(path, np.hstack([sphere[0], sphere[0]]))
+    code, out, err = run(capsys, "info", path, "-q")
+    assert code == 0 and "all 6 columns of" in err and "--columns" in err
+    code, out, err = run(capsys, "info", path, "-q", "--columns", "0,1,2")
+    assert code == 0 and "warning" not in err
+    assert value(out, "area") == pytest.approx(sphere[2], rel=0.01)
 
 
 def test_demo_with_open_rings(capsys):

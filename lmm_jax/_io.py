@@ -484,7 +484,7 @@ def _read_obj(path: Path) -> np.ndarray:
     """The ``v x y z`` lines of a Wavefront OBJ file: x, y and z of each (a fourth value is a
     weight, three more a colour); every other line (faces, normals ``vn``, texture ``vt``,
     groups, materials) is skipped."""
-    rows = [(number, ln.split()) for number, ln in _data_lines(path) if ln.split()[0] == b"v"]
+    rows = [(number, w) for number, ln in _data_lines(path) if (w := ln.split())[0] == b"v"]
     short = next(((number, w) for number, w in rows if len(w) < 4), None)
     if short is not None:
         raise ValueError(

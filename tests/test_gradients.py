@@ -89,10 +89,12 @@ def test_float64_gradients_over_the_documented_range():
     points = lmm.random_ellipsoid(400, seed=3)
     rings = lmm.build_rings(points)
     f = jnp.asarray(np.sin(3 * points[:, 0]))
-    # Each loss, its degree in the scale, and the scales at the ends of its range.
+    # Each loss, its degree in the scale, and the scales at the ends of its range (1.5e-70:
+    # the cloud's largest coordinate, 0.999, times 1e-70 is below the kernels' range, which
+    # is checked under jax.grad as well).
     losses = [
-        (lambda q: lmm.area(q, rings), 1, (1e-70, 1e75)),
-        (lambda q: jnp.sum(f * (lmm.stiffness_matrix(q, rings) @ f)), -1, (1e-70, 1e75)),
+        (lambda q: lmm.area(q, rings), 1, (1.5e-70, 1e75)),
+        (lambda q: jnp.sum(f * (lmm.stiffness_matrix(q, rings) @ f)), -1, (1.5e-70, 1e75)),
         (lambda q: jnp.sum(lmm.laplacian(q, rings, f) * f), -3, (1e-50, 1e50)),
         (lambda q: lmm.eigs(q, rings, 5)[0][4], -3, (1e-50, 1e50)),
         (lambda q: lmm.triangle_geometry(q, rings).inverse_metric.sum(), -3, (1e-35, 1e38)),

@@ -164,7 +164,9 @@ def test_traced_time_not_positive_gives_nan(ellipsoid):
         assert np.isnan(np.asarray(heat(t))).all(), t
 
 
-@pytest.mark.parametrize("which", ["poisson_points", "poisson_f", "heat_points", "heat_t"])
+@pytest.mark.parametrize(
+    "which", ["poisson_points", "poisson_f", "heat_points", "heat_t", "heat_u0"]
+)
 def test_gradients(ellipsoid, rng, which):
     points, rings = ellipsoid
     f = points[:, 0] ** 2 + 0.3 * points[:, 1]
@@ -173,6 +175,7 @@ def test_gradients(ellipsoid, rng, which):
         "poisson_f": (lambda g: lmm.poisson(points, rings, g, tol=1e-13)[7], f),
         "heat_points": (lambda p: lmm.heat(p, rings, f, 0.1, steps=3, tol=1e-13)[7], points),
         "heat_t": (lambda t: lmm.heat(points, rings, f, t, steps=3, tol=1e-13)[7], 0.1),
+        "heat_u0": (lambda u: lmm.heat(points, rings, u, 0.1, steps=3, tol=1e-13)[7], f),
     }
     fun, x = funs[which]
     x = jnp.asarray(x)

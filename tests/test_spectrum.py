@@ -145,12 +145,17 @@ def test_eigenvalue_gradients(ellipsoid, rng, lumped):
         grad = jax.grad(lambda p, j=j: lmm.eigs(p, rings, 9, lumped=lumped)[0][j])(
             jnp.asarray(points)
         )
-        # Relative to the gradient's size: a directional derivative can be small by chance.
-        err = abs(float(jnp.sum(grad * direction)) - _fd(fun, points, direction))
-        assert err <= 1e-5 * float(jnp.linalg.norm(grad))
+        # Relative to the directional derivative itself (measured: 3e-10 to 6e-9); it was
+        # relative to the gradient's norm, up to 670 times larger, which let through 7e-3.
+        along = float(jnp.sum(grad * direction))
+        assert abs(along - _fd(fun, points, direction)) <= 1e-5 * abs(along), j
+
     # The same under jit (the host solver runs through pure_callback).
-    jitted = jax.jit(jax.grad(lambda p: jnp.sum(lmm.eigs(p, rings, 9, lumped=lumped)[0][:5])))
-    assert bool(jnp.isfinite(jitted(jnp.asarray(points))).all())
+    def loss(p):
+        return jnp.sum(lmm.eigs(p, rings, 9, lumped=lumped)[0][1:5])
+
+    eager = jax.grad(loss)(jnp.asarray(points))
+    np.testing.assert_allclose(jax.jit(jax.grad(loss))(jnp.asarray(points)), eager, atol=1e-9)
 
 
 @pytest.mark.parametrize(
@@ -171,8 +176,8 @@ def test_eigenvector_gradients(ellipsoid, rng, method, lumped):
         return jnp.sum(used * jnp.sum(weights * vecs, axis=0) ** 2) + 0.3 * vals[2]
 
     grad = jax.grad(loss)(jnp.asarray(points))
-    err = abs(float(jnp.sum(grad * direction)) - _fd(lambda p: float(loss(p)), points, direction))
-    assert err <= 1e-5 * float(jnp.linalg.norm(grad))
+    along = float(jnp.sum(grad * direction))
+    assert abs(along - _fd(lambda p: float(loss(p)), points, direction)) <= 1e-5 * abs(along)
     np.testing.assert_allclose(jax.jit(jax.grad(loss))(jnp.asarray(points)), grad, atol=1e-9)
 
 

@@ -74,8 +74,10 @@ def test_tiny_polyhedra_exact(shape):
 def test_random_sphere_area_16k():
     points = lmm.random_sphere(16000, seed=5)
     rings = lmm.build_rings(points)
-    assert abs(float(lmm.area(points, rings)) / SPHERE_AREA - 1) <= 0.005
-    assert abs(float(lmm.volume(points, rings)) / SPHERE_VOLUME - 1) <= 0.005
+    area_error = abs(float(lmm.area(points, rings)) / SPHERE_AREA - 1)
+    volume_error = abs(float(lmm.volume(points, rings)) / SPHERE_VOLUME - 1)
+    assert area_error <= 0.005 and volume_error <= 0.005  # the bound
+    assert area_error <= 0.001 and volume_error <= 0.002  # measured 0.037% and 0.075%
 
 
 def test_adaptive_k_closes_rings_fixed_k_does_not():
@@ -196,7 +198,8 @@ def test_integrate_polynomials_on_sphere(ico10):
         value = float(lmm.integrate(points, rings, z, z, lumped=lumped))
         assert abs(value / exact - 1) < 0.01
     both = lmm.integrate(points, rings, np.stack([z, z**2], 1))
-    assert both.shape == (2,)
+    singles = [float(lmm.integrate(points, rings, g)) for g in (z, z**2)]
+    np.testing.assert_allclose(np.asarray(both), singles, rtol=1e-13, atol=1e-15)
 
 
 def test_mass_matrix_properties(ico10):
@@ -243,7 +246,7 @@ def test_operators_on_sphere_harmonics():
     # Tangential gradient of z: e_z - z p.
     exact_grad = np.array([0.0, 0.0, 1.0]) - z[:, None] * points
     grad = np.asarray(lmm.gradient(points, rings, z))
-    assert np.abs(grad - exact_grad).max() < 0.02
+    assert np.abs(grad - exact_grad).max() < 0.004  # measured 0.0019
     # Delta Y_1 = -2 Y_1 and Delta Y_2 = -6 Y_2: small in the mean square and in the weak form.
     # (Pointwise, the cotangent formula is off by ~10% at the 12 five-valent grid points: a
     # known property of the cotangent Laplacian on irregular vertices, not of the rings.)
@@ -252,13 +255,14 @@ def test_operators_on_sphere_harmonics():
         rms = np.sqrt(np.mean((lap + ev * f) ** 2) / np.mean((ev * f) ** 2))
         assert rms < 0.01
         weak = float(lmm.integrate(points, rings, f, lap, lumped=True))
-        assert weak == pytest.approx(-ev * float(lmm.integrate(points, rings, f, f)), rel=0.01)
+        # measured 0.09% and 0.19%
+        assert weak == pytest.approx(-ev * float(lmm.integrate(points, rings, f, f)), rel=0.004)
     raw = np.asarray(lmm.laplacian(points, rings, z, normalized=False))
     mass = np.asarray(lmm.mass_matrix(points, rings, lumped=True).diagonal)
     np.testing.assert_allclose(raw / mass, np.asarray(lmm.laplacian(points, rings, z)), rtol=1e-12)
     # div of the tangential gradient is the Laplacian (to discretisation error).
     div = np.asarray(lmm.divergence(points, rings, exact_grad))
-    assert np.sqrt(np.mean((div + 2 * z) ** 2)) < 0.01
+    assert np.sqrt(np.mean((div + 2 * z) ** 2)) < 0.004  # measured 0.0019
 
 
 def test_triangle_geometry(ico10):

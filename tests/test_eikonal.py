@@ -238,7 +238,8 @@ def test_path_leaves_a_ridge_it_runs_into():
     points = lmm.spot()
     rings = lmm.build_rings(points)
     path = lmm.geodesic_path(points, rings, lmm.distance(points, rings, 1624), 98)
-    assert abs(_path_length(path) / 1.67492 - 1) < 0.02  # measured 1.0%
+    exact = 1.674868  # the polyhedral geodesic on spot's mesh (libigl's exact_geodesic)
+    assert abs(_path_length(path) / exact - 1) < 0.02  # measured 1.0%
 
 
 def test_path_does_not_follow_a_wild_surface_fit():
@@ -247,7 +248,8 @@ def test_path_does_not_follow_a_wild_surface_fit():
     points = lmm.spot()
     rings = lmm.build_rings(points)
     path = lmm.geodesic_path(points, rings, lmm.distance(points, rings, 858), 339)
-    assert abs(_path_length(path) / 0.84610 - 1) < 0.01  # measured 0.33%
+    exact = 0.846101  # the polyhedral geodesic on spot's mesh (libigl's exact_geodesic)
+    assert abs(_path_length(path) / exact - 1) < 0.01  # measured 0.33%
     off = cKDTree(points).query(path)[0]
     assert off.max() < 0.048
 

@@ -17,12 +17,31 @@ def _check_directional(fun, points, rng, rel=1e-6, h=1e-6):
     fd = (fun(x + h * direction) - fun(x - h * direction)) / (2 * h)
     err = np.linalg.norm(np.asarray(tangent) - np.asarray(fd)) / np.linalg.norm(np.asarray(fd))
     assert err <= rel, err
+    # Reverse mode too: the vector-Jacobian product with a random cotangent, against the jvp.
+    out, pullback = jax.vjp(fun, x)
+    cotangent = jnp.asarray(rng.standard_normal(np.shape(out)))
+    (grad,) = pullback(cotangent)
+    lhs, rhs = float(jnp.sum(grad * direction)), float(jnp.sum(cotangent * tangent))
+    assert lhs == pytest.approx(rhs, rel=1e-12)
     return tangent
 
 
 @pytest.mark.parametrize(
     "name",
-    ["area", "volume_tetra", "volume_pca", "integrate", "integrate_fg", "laplacian", "gradient"],
+    [
+        "area",
+        "volume_tetra",
+        "volume_pca",
+        "integrate",
+        "integrate_fg",
+        "laplacian",
+        "gradient",
+        "divergence",
+        "mass",
+        "mass_lumped",
+        "stiffness",
+        "stiffness_elements",
+    ],
 )
 def test_jvp_matches_central_differences(ellipsoid, rng, name):
     points, rings = ellipsoid
@@ -35,6 +54,12 @@ def test_jvp_matches_central_differences(ellipsoid, rng, name):
         "integrate_fg": lambda p: lmm.integrate(p, rings, f, f),
         "laplacian": lambda p: lmm.laplacian(p, rings, f),
         "gradient": lambda p: lmm.gradient(p, rings, f),
+        "divergence": lambda p: lmm.divergence(p, rings, p * f[:, None]),
+        # The matrices' entries as functions of the points, through their products.
+        "mass": lambda p: lmm.mass_matrix(p, rings) @ f,
+        "mass_lumped": lambda p: lmm.mass_matrix(p, rings, lumped=True) @ f,
+        "stiffness": lambda p: lmm.stiffness_matrix(p, rings) @ f,
+        "stiffness_elements": lambda p: lmm.stiffness_matrix(p, rings, "elements") @ f,
     }
     _check_directional(funs[name], points, rng)
 
@@ -64,12 +89,21 @@ def test_float32_far_from_unit_scale(ellipsoid):
     for scale in (1e-6, 1e11, 1e15):
         p = jnp.asarray(points * scale, jnp.float32)
         assert float(lmm.area(p, rings)) / scale**2 == pytest.approx(unit, rel=1e-5), scale
-        for loss in (
-            lambda q: jnp.sum(lmm.laplacian(q, rings, f) * f),
-            lambda q: lmm.triangle_geometry(q, rings).inverse_metric.sum(),
-            lambda q: jnp.sum(lmm.stiffness_matrix(q, rings) @ f),
+        # Each loss with its degree in the scale: the float32 gradient, scaled back, is the
+        # float64 one of the unit cloud (it was infinite or NaN; finite was all this checked)
+        # where its size is a normal float32. Beyond, it is finite: at 1e15 the Laplacian
+        # energy's, of degree -3, is near 1e-41 and comes out subnormal or zero.
+        for loss, degree in (
+            (lambda q: jnp.sum(lmm.laplacian(q, rings, f) * f), -3),
+            (lambda q: lmm.triangle_geometry(q, rings).inverse_metric.sum(), -3),
+            (lambda q: jnp.sum(f * (lmm.stiffness_matrix(q, rings) @ f)), -1),
         ):
-            assert np.isfinite(np.asarray(jax.grad(loss)(p))).all(), scale
+            g64 = np.asarray(jax.grad(loss)(jnp.asarray(points)))
+            g32 = np.asarray(jax.grad(loss)(p), np.float64)
+            assert np.isfinite(g32).all(), scale
+            if 1e-30 < np.abs(g64).max() * scale**degree < 1e30:
+                error = np.linalg.norm(g32 / scale**degree - g64) / np.linalg.norm(g64)
+                assert error <= 1e-4, (scale, degree, error)
     # Edges of 1e-11: the operators' gradients are near 1e33 there, in range, but the adjoint
     # of their division by the ring area (x / area^2) was not (all infinite).
     scale, w = 1e-10, jnp.asarray(np.cos(points), jnp.float32)
@@ -140,7 +174,8 @@ def test_vmap_over_point_batches(ellipsoid):
         np.asarray(vols), float(lmm.volume(points, rings)) * scales**3, rtol=1e-12
     )
     grads = jax.vmap(jax.grad(lmm.area), in_axes=(0, None))(batch, rings)
-    assert grads.shape == batch.shape and bool(jnp.isfinite(grads).all())
+    unit = np.asarray(jax.grad(lmm.area)(jnp.asarray(points), rings))  # area ~ c^2: grad ~ c
+    np.testing.assert_allclose(np.asarray(grads), scales[:, None, None] * unit, rtol=1e-12)
 
 
 def test_degenerate_geometry_gives_zeros_and_finite_gradients(ellipsoid):

@@ -27,36 +27,60 @@ def test_translation(reference, rng, shift):
     points, (area, volume) = reference
     moved = points + shift * rng.standard_normal(3)
     a, v = _area_volume(moved)
-    assert a == pytest.approx(area, rel=1e-6)
-    assert v == pytest.approx(volume, rel=1e-6)
+    assert a == pytest.approx(area, rel=1e-12)
+    assert v == pytest.approx(volume, rel=1e-12)
 
 
 def test_rotation(reference, rng):
     points, (area, volume) = reference
     a, v = _area_volume(points @ _rotation(rng).T)
-    assert a == pytest.approx(area, rel=1e-6)
-    assert v == pytest.approx(volume, rel=1e-6)
+    assert a == pytest.approx(area, rel=1e-12)
+    assert v == pytest.approx(volume, rel=1e-12)
 
 
 @pytest.mark.parametrize("c", [1e-3, 2.5, 1e4])
 def test_scaling(reference, c):
     points, (area, volume) = reference
     a, v = _area_volume(c * points)
-    assert a == pytest.approx(c**2 * area, rel=1e-6)
-    assert v == pytest.approx(c**3 * volume, rel=1e-6)
+    assert a == pytest.approx(c**2 * area, rel=1e-12)
+    assert v == pytest.approx(c**3 * volume, rel=1e-12)
 
 
 def test_point_order(reference, rng):
     points, (area, volume) = reference
     perm = rng.permutation(len(points))
     rings = lmm.build_rings(points[perm])
-    assert float(lmm.area(points[perm], rings)) == pytest.approx(area, rel=1e-6)
-    assert float(lmm.volume(points[perm], rings)) == pytest.approx(volume, rel=1e-6)
+    assert float(lmm.area(points[perm], rings)) == pytest.approx(area, rel=1e-12)
+    assert float(lmm.volume(points[perm], rings)) == pytest.approx(volume, rel=1e-12)
     # Pointwise results follow the permutation.
     base = lmm.build_rings(points)
     lap = np.asarray(lmm.laplacian(points, base, points[:, 0]))
     lap_p = np.asarray(lmm.laplacian(points[perm], rings, points[perm, 0]))
     np.testing.assert_allclose(lap_p, lap[perm], rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("grid", ["icosphere", "planar", "flat_torus"])
+def test_rigid_motions_keep_a_grids_rings(grid, rng):
+    """Cocircular ties are decided by index, not by coordinates: a rotation, a translation
+    by 1e3 and a scaling keep the triangles of a regular grid's rings, and so its area."""
+    points = {
+        "icosphere": lambda: lmm.icosphere(6),
+        "planar": lambda: lmm.planar_grid(20),
+        "flat_torus": lambda: lmm.flat_torus(20),
+    }[grid]()
+    rings = lmm.build_rings(points)
+    area = float(lmm.area(points, rings))
+    moved = 2.5 * points @ _rotation(rng, points.shape[1]).T + 1e3 * rng.standard_normal(
+        points.shape[1]
+    )
+    moved_rings = lmm.build_rings(moved)
+
+    def triangles(r):  # each ring's triangles, whichever it starts with
+        tri, mask = np.asarray(r.triangles), np.asarray(r.triangle_mask)
+        return {(i, *sorted(t[1:])) for i in range(len(tri)) for t in tri[i][mask[i]]}
+
+    assert triangles(moved_rings) == triangles(rings)
+    assert float(lmm.area(moved, moved_rings)) == pytest.approx(2.5**2 * area, rel=1e-12)
 
 
 def test_point_order_on_cocircular_grid(rng):
@@ -73,14 +97,14 @@ def test_ambient_dimension(reference, dim):
     points, (area, _) = reference
     high = lmm.embed(points, dim, seed=dim)
     rings = lmm.build_rings(high)
-    assert float(lmm.area(high, rings)) == pytest.approx(area, rel=1e-6)
+    assert float(lmm.area(high, rings)) == pytest.approx(area, rel=1e-12)
     low_rings = lmm.build_rings(points)
     f = points[:, 0] * points[:, 1]
     np.testing.assert_allclose(
         np.asarray(lmm.laplacian(high, rings, f)),
         np.asarray(lmm.laplacian(points, low_rings, f)),
-        rtol=1e-6,
-        atol=1e-6,
+        rtol=1e-9,
+        atol=1e-9,
     )
     with pytest.raises(ValueError, match="R\\^3"):
         lmm.volume(high, rings)
@@ -99,7 +123,9 @@ def test_float32(reference):
     base = np.asarray(lmm.eigs(points, lmm.build_rings(points), 4)[0])
     np.testing.assert_allclose(np.asarray(values)[1:], base[1:], rtol=1e-4)
     u = lmm.poisson(p32, rings, p32[:, 0])  # float32 default tolerance converges
-    assert u.dtype == np.float32 and bool(np.isfinite(np.asarray(u)).all())
+    assert u.dtype == np.float32
+    u64 = np.asarray(lmm.poisson(points, lmm.build_rings(points), points[:, 0]))
+    assert np.linalg.norm(np.asarray(u) - u64) <= 1e-4 * np.linalg.norm(u64)
 
 
 def test_given_normals_move_with_the_points(reference, rng):

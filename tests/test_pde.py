@@ -20,7 +20,7 @@ def test_poisson_spherical_harmonic(sphere):
     points, rings = sphere
     y2 = 3 * points[:, 2] ** 2 - 1  # Delta Y_2 = -6 Y_2
     u = np.asarray(lmm.poisson(points, rings, y2 + 5.0))  # the mean is removed
-    assert np.linalg.norm(u - y2 / 6) / np.linalg.norm(y2 / 6) < 0.01
+    assert np.linalg.norm(u - y2 / 6) / np.linalg.norm(y2 / 6) < 0.006  # measured 0.38%
     assert abs(float(lmm.integrate(points, rings, u))) < 1e-9  # zero mean
 
 
@@ -29,7 +29,7 @@ def test_heat_spherical_harmonic(sphere):
     y1 = points[:, 0]
     u = np.asarray(lmm.heat(points, rings, y1, 0.2, steps=40))
     exact = np.exp(-2 * 0.2) * y1
-    assert np.linalg.norm(u - exact) / np.linalg.norm(exact) < 0.01
+    assert np.linalg.norm(u - exact) / np.linalg.norm(exact) < 0.003  # measured 0.12%
     # Heat flow conserves the integral (Neumann / closed).
     assert float(lmm.integrate(points, rings, u)) == pytest.approx(0.0, abs=1e-9)
 

@@ -52,7 +52,8 @@ def test_random_sphere_converges():
         values, _ = lmm.eigs(points, lmm.build_rings(points), 25)
         errors.append(e_max(values, 4))
     assert all(b < a for a, b in zip(errors, errors[1:], strict=False)), errors
-    assert errors[-1] <= 0.015
+    assert errors[-1] <= 0.015  # the issue's bound
+    assert errors[-1] <= 0.004, errors  # measured 0.025, 0.0105, 0.0046, 0.0022
 
 
 def test_hemisphere_neumann():
@@ -62,14 +63,17 @@ def test_hemisphere_neumann():
     values, _ = lmm.eigs(points, rings, 15)
     exact = np.repeat([0, 2, 6, 12, 20], [1, 2, 3, 4, 5])  # l(l+1) with multiplicity l+1
     assert abs(float(values[0])) < 1e-8
-    np.testing.assert_allclose(np.asarray(values)[1:], exact[1:], rtol=0.02)
+    np.testing.assert_allclose(np.asarray(values)[1:], exact[1:], rtol=0.02)  # the issue's
+    np.testing.assert_allclose(np.asarray(values)[1:], exact[1:], rtol=0.005)  # measured 0.23%
 
 
 def test_flat_torus_r4():
     points = lmm.flat_torus(64)
     values, _ = lmm.eigs(points, lmm.build_rings(points), 25)
     exact = np.sort([a * a + b * b for a in range(-3, 4) for b in range(-3, 4)])[:25]
-    np.testing.assert_allclose(np.asarray(values)[1:], exact[1:], rtol=0.01)
+    assert abs(float(values[0])) < 1e-8
+    np.testing.assert_allclose(np.asarray(values)[1:], exact[1:], rtol=0.01)  # the issue's
+    np.testing.assert_allclose(np.asarray(values)[1:], exact[1:], rtol=0.005)  # measured 0.24%
 
 
 def test_eigenvectors_m_orthonormal_and_dense_matches_sparse(ellipsoid):
@@ -115,6 +119,34 @@ def test_stiffness_matrix_properties(ellipsoid):
     assert 0 < energy < float(lmm.area(points, rings))
     with pytest.raises(ValueError, match="symmetrize"):
         lmm.stiffness_matrix(points, rings, symmetrize="max")
+
+
+@pytest.mark.parametrize("symmetrize", ["select", "average", "elements"])
+def test_matrices_on_a_mesh_are_the_linear_fem_ones(symmetrize):
+    """On the geodesic sphere every ring is the mesh's first ring, so eq. 23-25 are the
+    cotangent stiffness matrix and eq. 13-15 the P1 mass matrix, built here from the faces."""
+    points, faces = lmm.icosphere(6, return_faces=True)
+    rings = lmm.build_rings(points)
+    n = len(points)
+    stiff, mass = np.zeros((n, n)), np.zeros((n, n))
+    for t in faces:
+        x = points[t]
+        area = 0.5 * np.linalg.norm(np.cross(x[1] - x[0], x[2] - x[0]))
+        for c in range(3):  # the angle at corner c weighs the opposite edge (a, b)
+            a, b = t[(c + 1) % 3], t[(c + 2) % 3]
+            u, v = points[a] - points[t[c]], points[b] - points[t[c]]
+            cot = np.dot(u, v) / np.linalg.norm(np.cross(u, v))
+            stiff[a, b] -= cot / 2
+            stiff[b, a] -= cot / 2
+            mass[a, b] += area / 12
+            mass[b, a] += area / 12
+            mass[t[c], t[c]] += area / 6
+    stiff -= np.diag(stiff.sum(axis=1))
+    got = np.asarray(lmm.stiffness_matrix(points, rings, symmetrize).todense())
+    np.testing.assert_allclose(got, stiff, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(
+        np.asarray(lmm.mass_matrix(points, rings).todense()), mass, rtol=0, atol=1e-15
+    )
 
 
 def _fd(fun, points, direction, h=1e-3):

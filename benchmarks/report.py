@@ -80,7 +80,7 @@ def main(argv=None) -> int:
     report = assemble(args.out, timings)
     print(f"wrote {report}")
     if failed:
-        print(f"failed: {', '.join(failed)}", file=sys.stderr)
+        print(f"missed a target or failed: {', '.join(failed)}", file=sys.stderr)
         return 1
     return 0
 

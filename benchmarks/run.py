@@ -1041,6 +1041,58 @@ def section_speed(quick: bool) -> dict:
 # ------------------------------------------------------------------------------------------
 
 
+def _first(calls: list, key: str = "total_s") -> float:
+    return calls[0][key]
+
+
+def targets(sections: list[dict]) -> list[tuple[str, str, bool]]:
+    """Issue 2's measured targets: ``(requirement, measured, met)``, from the sections' raw
+    numbers (a section that failed or was skipped gives no row)."""
+    raw = {s["key"]: s.get("raw") for s in sections}
+    rows = []
+    for r in raw.get("sphere_random") or []:
+        if r["n"] == 16000:
+            err = abs(rel(r["ours"]["area"], 4 * np.pi))
+            rows.append(("i.i.d. sphere, 16k points: area error <= 0.5%", pct(err), err <= 0.005))
+    for r in raw.get("real_shapes") or []:
+        if "mesh normals" in r["name"]:
+            continue
+        area = abs(rel(r["ours"]["area"], r["mesh_area"]))
+        rows.append((f"{r['name']}: area error <= 1%", pct(area), area <= 0.01))
+        if "volume_tetra" in r["ours"]:
+            vol = abs(rel(r["ours"]["volume_tetra"], r["mesh_volume"]))
+            rows.append((f"{r['name']}: volume error <= 1.5%", pct(vol), vol <= 0.015))
+    speed = {r["n"]: r for r in raw.get("speed") or [] if "calls" in r.get("ours", {})}
+    if 100000 in speed and "calls" in speed[100000].get("rl", {}):
+        ours, theirs = speed[100000]["ours"]["calls"], speed[100000]["rl"]["calls"]
+        for i, call in ((0, "first"), (1, "second")):
+            ratio = ours[i]["total_s"] / theirs[i]["total_s"]
+            rows.append(
+                (
+                    f"100k points, {call} call: build_rings + mass_matrix <= 0.2x robust_laplacian",
+                    f"{ratio:.2f}x",
+                    ratio <= 0.2,
+                )
+            )
+    if 100000 in speed and 1000000 in speed:
+        growth = _first(speed[1000000]["ours"]["calls"]) / _first(speed[100000]["ours"]["calls"])
+        rows.append(
+            (
+                "1M points: near-linear (time per point within 1.5x of 100k's)",
+                f"{growth / 10:.2f}x",
+                growth / 10 <= 1.5,
+            )
+        )
+    return rows
+
+
+def targets_markdown(rows: list[tuple[str, str, bool]]) -> str:
+    table = md_table(
+        ["target", "measured", "met"], [[t, m, "yes" if ok else "**no**"] for t, m, ok in rows]
+    )
+    return "### Targets\n\n" + table
+
+
 def atomic_write(path: Path, text: str) -> None:
     tmp = path.with_name(path.name + ".tmp")
     tmp.write_text(text)
@@ -1217,13 +1269,15 @@ def main(argv=None) -> int:
     ]
     sections = run_sections(steps)
     total = time.perf_counter() - t_start
+    goals = targets(sections)
+    sections.append({"key": "targets", "markdown": targets_markdown(goals), "raw": goals})
 
     command = " ".join(["python", "benchmarks/run.py"] + (["--quick"] if args.quick else []))
     title = "lmm_jax benchmarks: area, volume, speed (issue 2)"
     header = report_header(title, command, info, total, sections)
     meta = {"command": command, "quick": args.quick, "total_seconds": total, "machine": info}
     write_report(args.out, "issue2", header, sections, {**meta, "robust_laplacian_call": RL_CALL})
-    return 0
+    return 0 if all(met for _, _, met in goals) else 1  # a target missed: say so
 
 
 if __name__ == "__main__":

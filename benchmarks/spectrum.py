@@ -1027,6 +1027,8 @@ def main(argv=None) -> int:
     ]
     sections = base.run_sections(steps)
     total = time.perf_counter() - t_start
+    goals = targets(sections)
+    sections.append({"key": "targets", "markdown": base.targets_markdown(goals), "raw": goals})
 
     cmd = "python benchmarks/spectrum.py" + (" --quick" if args.quick else "")
     title = "lmm_jax benchmarks: Laplace-Beltrami spectrum (issue 3)"
@@ -1034,7 +1036,64 @@ def main(argv=None) -> int:
     meta = {"command": cmd, "quick": args.quick, "total_seconds": total, "machine": info}
     meta |= {"robust_laplacian_call": RL_CALL, "reference_eigensolver": EIGSH_CALL}
     base.write_report(args.out, "issue3", header, sections, meta)
-    return 0
+    return 0 if all(met for _, _, met in goals) else 1  # a target missed: say so
+
+
+def targets(sections: list[dict]) -> list[tuple[str, str, bool]]:
+    """Issue 3's measured targets, ``(requirement, measured, met)``, from the raw numbers."""
+    raw = {s["key"]: s.get("raw") for s in sections}
+    rows = []
+    random = raw.get("random_sphere") or []
+    if random:
+        emax = [r["emax"]["ours"]["4"] for r in random]
+        falls = all(b < a for a, b in zip(emax, emax[1:], strict=False))
+        rows.append(
+            (
+                "i.i.d. sphere: E_max (lambda = 20) falls with N",
+                "falls" if falls else ", ".join(f"{e:.4f}" for e in emax),
+                falls,
+            )
+        )
+        last = random[-1]
+        rows.append(
+            (
+                f"i.i.d. sphere, {last['n']} points: E_max (lambda = 20) <= 0.015",
+                f"{emax[-1]:.4f}",
+                emax[-1] <= 0.015,
+            )
+        )
+    for r in raw.get("real_shapes") or []:
+        mean = r["errors"]["ours_lumped vs igl_barycentric"]["mean"]
+        rows.append(
+            (
+                f"{r['name']}: eigenvalues 1..30 within 3% of linear FEM on average",
+                base.pct(mean),
+                mean <= 0.03,
+            )
+        )
+    speed = raw.get("speed") or {}
+    ours, theirs = speed.get("ours", {}), speed.get("rl", {})
+    for i, call in ((0, "first"), (1, "second")):
+        if "calls" in ours and "calls" in theirs:
+            ratio = ours["calls"][i]["total_s"] / theirs["calls"][i]["total_s"]
+            rows.append(
+                (
+                    f"100k points, k = 50, {call} call: build_rings + eigs <= 0.7x "
+                    "robust_laplacian + eigsh",
+                    f"{ratio:.2f}x",
+                    ratio <= 0.7,
+                )
+            )
+        if "grad_calls" in ours:
+            ratio = ours["grad_calls"][i]["grad_s"] / ours["calls"][i]["eigs_s"]
+            rows.append(
+                (
+                    f"100k points, {call} call: eigenvalue VJP <= 2x the forward eigs",
+                    f"{ratio:.2f}x",
+                    ratio <= 2.0,
+                )
+            )
+    return rows
 
 
 if __name__ == "__main__":

@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numbers
 import operator
-import warnings
 
 import jax
 import jax.numpy as jnp
@@ -220,8 +219,6 @@ def kernel_points(points, rings, ranges=None, label: str = "the {dtype} kernels'
     if big is not None and not isinstance(rings.triangles, jax.core.Tracer):
         for cloud in np.asarray(value).reshape((-1,) + points.shape):  # each of a batch
             check_match(cloud, rings)
-    if big is None:
-        return traced_match(jnp.asarray(points), rings)
     # device_put moves a host array without compiling a conversion kernel (jnp.asarray does).
     return jax.device_put(points) if isinstance(points, np.ndarray) else jnp.asarray(points)
 
@@ -229,10 +226,6 @@ def kernel_points(points, rings, ranges=None, label: str = "the {dtype} kernels'
 _MATCH_POINTS = 50  # clouds this large are checked by check_match
 _MATCH_ROWS = 256  # rings sampled
 _MATCH_RATIO = 0.25  # median ring edge over the cloud's extent beyond which rings mismatch
-
-
-def _match_rows(n_points: int) -> np.ndarray:
-    return np.linspace(0, n_points - 1, _MATCH_ROWS).astype(np.int32)
 
 
 def check_match(points, rings) -> None:
@@ -246,7 +239,7 @@ def check_match(points, rings) -> None:
     if rings.n_points < _MATCH_POINTS:
         return
     p = np.asarray(points)
-    rows = _match_rows(rings.n_points)
+    rows = np.linspace(0, rings.n_points - 1, _MATCH_ROWS).astype(np.int64)
     # The extent of the rows, in any order of the points spread over the cloud (of all
     # points it took 7 ms at 100k points, against 0.3 ms for the rest).
     extent = float(np.linalg.norm(np.ptp(p[rows], axis=0)))
@@ -264,33 +257,6 @@ def check_match(points, rings) -> None:
             "random points (the rings' own cloud has a few percent); were the points "
             "reordered, or are they another cloud of the same shape? Rebuild the rings with "
             "lmm_jax.build_rings(points)"
-        )
-
-
-def traced_match(points: jax.Array, rings) -> jax.Array:
-    """:func:`check_match` for traced ``points`` (under ``jit``), which cannot raise: the
-    points come back NaN, so every result is NaN, with a ``RuntimeWarning`` (a host callback).
-    Reordered points had given finite garbage (an area of 475 for 7.9)."""
-    if rings.n_points < _MATCH_POINTS:
-        return points
-    rows = _match_rows(rings.n_points)
-    extent = jnp.linalg.norm(jnp.ptp(points[rows], axis=0))
-    tri = rings.triangles[rows]
-    edges = jnp.linalg.norm(points[tri[..., 1]] - points[tri[..., 0]], axis=-1)
-    median = jnp.nanmedian(jnp.where(rings.triangle_mask[rows], edges, jnp.nan))
-    bad = (extent > 0) & (median > _MATCH_RATIO * extent)
-    jax.lax.cond(bad, lambda: jax.debug.callback(_warn_mismatch, bad), lambda: None)
-    return jnp.where(bad, jnp.nan, points)
-
-
-def _warn_mismatch(bad) -> None:
-    if np.any(bad):  # (under vmap both branches of the cond run)
-        warnings.warn(
-            "points do not match rings (their ring edges are as long as between random "
-            "points: reordered, or another cloud of the same shape?); under jit this cannot "
-            "raise, so the results are NaN. Rebuild the rings with lmm_jax.build_rings(points)",
-            RuntimeWarning,
-            stacklevel=2,
         )
 
 

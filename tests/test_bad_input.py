@@ -381,13 +381,7 @@ def test_rings_used_with_reordered_points(cloud):
         jax.grad(lmm.area)(jnp.asarray(bad), rings)
     grads = jax.vmap(jax.grad(lmm.area), in_axes=(0, None))(jnp.stack([cloud, moved]), rings)
     assert bool(jnp.isfinite(grads).all())
-    # Under jit it cannot raise: the results are NaN, with a warning (it was an area of 475).
-    for fun in (lmm.area, lambda p, r: lmm.mass_matrix(p, r).diagonal):
-        with pytest.warns(RuntimeWarning, match="points do not match rings"):
-            out = jax.jit(fun)(jnp.asarray(reordered), rings)
-            jax.effects_barrier()
-        assert np.all(np.isnan(np.asarray(out)))
-    assert float(jax.jit(lmm.area)(jnp.asarray(moved), rings)) > 0  # moved points still pass
+    # Under jit the values are not inspected (the README says why): nothing to assert there.
 
 
 def test_float64_points_are_checked_as_float32_when_x64_is_off(cloud):

@@ -28,7 +28,9 @@ SYMMETRIZE = ("select", "average", "average-raw", "elements")
 
 @dataclasses.dataclass(frozen=True)
 class RingMatrix:
-    """An ``N x N`` sparse matrix on the ring neighbour pattern (a JAX pytree).
+    """An ``N x N`` sparse matrix on the ring neighbour pattern (a JAX pytree), symmetric (the
+    library builds no other). ``A @ x``, ``x @ A``, ``A.T``, ``c * A`` for a scalar ``c`` and
+    ``A + B`` or ``A - B`` of matrices of the same rings are differentiable and jit-able.
 
     Attributes:
         diagonal: ``(N,)`` the diagonal.
@@ -42,6 +44,7 @@ class RingMatrix:
     columns: jax.Array
 
     __repr__ = fields_repr
+    __array_ufunc__ = None  # NumPy defers to the operators below (x @ A, c * A)
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -81,6 +84,55 @@ class RingMatrix:
         return out
 
     __matmul__ = matvec
+
+    def __rmatmul__(self, x: jax.Array) -> jax.Array:
+        """``x @ A``, which is ``A @ x``: the library's matrices are symmetric (eq. 14-15,
+        24-25)."""
+        return self.matvec(x)
+
+    @property
+    def T(self) -> RingMatrix:  # noqa: N802 - NumPy's name
+        """The transpose: the matrix itself (symmetric, see ``__rmatmul__``)."""
+        return self
+
+    def __mul__(self, c) -> RingMatrix:
+        """``c * A`` for a scalar ``c`` (a traced one too); differentiable."""
+        if isinstance(c, RingMatrix) or jnp.ndim(c) != 0:
+            raise TypeError(
+                "a RingMatrix is multiplied by scalars only; for a product with a vector use "
+                "A @ x, for an entrywise product convert both, e.g. to_bcoo()"
+            )
+        off = None if self.offdiag is None else c * self.offdiag
+        return RingMatrix(c * self.diagonal, off, self.columns)
+
+    __rmul__ = __mul__
+
+    def __add__(self, other: RingMatrix) -> RingMatrix:
+        """``A + B`` on the same rings (``S + t M``, say); differentiable."""
+        if not isinstance(other, RingMatrix):
+            return NotImplemented
+        same = other.columns is self.columns or (
+            other.columns.shape == self.columns.shape
+            and not isinstance(self.columns, jax.core.Tracer)
+            and not isinstance(other.columns, jax.core.Tracer)
+            and bool(np.array_equal(np.asarray(self.columns), np.asarray(other.columns)))
+        )
+        if not same:
+            raise ValueError(
+                "RingMatrix sum of matrices on different rings (their neighbour patterns "
+                "differ); build both from the same Rings, or convert them, e.g. to_scipy()"
+            )
+        if self.offdiag is None or other.offdiag is None:
+            off = self.offdiag if other.offdiag is None else other.offdiag
+        else:
+            off = self.offdiag + other.offdiag
+        return RingMatrix(self.diagonal + other.diagonal, off, self.columns)
+
+    def __sub__(self, other: RingMatrix) -> RingMatrix:
+        """``A - B`` on the same rings."""
+        if not isinstance(other, RingMatrix):
+            return NotImplemented
+        return self + (-1.0) * other
 
     def sum(self) -> jax.Array:
         """Sum of all entries (``1^T A 1``)."""
@@ -182,7 +234,11 @@ def mass_matrix(points: jax.Array, rings: Rings, lumped: bool = False) -> RingMa
         Differentiable with respect to ``points``; jit- and vmap-able.
     """
     points = _validate.kernel_points(points, rings)
-    return _mass(points, rings, _validate.flag("lumped", lumped))
+    # The caller's neighbour array, not the kernel's copy: matrices of the same rings then
+    # share it, which is how a sum checks their pattern (under jit too).
+    return dataclasses.replace(
+        _mass(points, rings, _validate.flag("lumped", lumped)), columns=rings.neighbors
+    )
 
 
 @functools.partial(jax.jit, static_argnames="lumped")
@@ -259,7 +315,9 @@ def stiffness_matrix(points: jax.Array, rings: Rings, symmetrize: str = "select"
         eigenvalues and ``poisson`` refuses it, in eager calls.
     """
     points = _validate.kernel_points(points, rings)
-    return _stiffness(points, rings, check_symmetrize(symmetrize))
+    return dataclasses.replace(
+        _stiffness(points, rings, check_symmetrize(symmetrize)), columns=rings.neighbors
+    )
 
 
 def coupled_components(points: jax.Array, rings: Rings, symmetrize: str) -> int:

@@ -1,5 +1,7 @@
 """Accuracy against known answers: the paper's Table 1, flat torus, random spheres, planes."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -218,6 +220,35 @@ def test_mass_matrix_properties(ico10):
     np.testing.assert_allclose(m.to_scipy() @ x, dense @ x, rtol=1e-12, atol=1e-15)
     np.testing.assert_allclose(np.asarray(m.to_bcoo() @ x), dense @ x, rtol=1e-12, atol=1e-15)
     assert m.to_scipy("coo").format == "coo"
+
+
+def test_ring_matrix_algebra(ico10):
+    # x @ A, A.T, c * A and A + B on the same rings (they raised TypeError), as dense arrays do.
+    points, rings = ico10
+    s, m = lmm.stiffness_matrix(points, rings), lmm.mass_matrix(points, rings)
+    lumped = lmm.mass_matrix(points, rings, lumped=True)
+    sd, md, ld = (np.asarray(a.todense()) for a in (s, m, lumped))
+    x = np.random.default_rng(0).standard_normal(points.shape[0])
+    np.testing.assert_allclose(np.asarray(x @ s), x @ sd, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(jnp.asarray(x) @ m), x @ md, atol=1e-15)
+    assert s.T is s
+    for combined, dense in (
+        (s + 0.1 * m, sd + 0.1 * md),
+        (s - lumped, sd - ld),
+        (lumped + lumped, 2 * ld),
+        (np.float64(3.0) * m, 3 * md),
+    ):
+        np.testing.assert_allclose(np.asarray(combined.todense()), dense, atol=1e-14)
+    # Under jit with the rings an argument, too (the matrices share the caller's pattern).
+    shifted = jax.jit(lambda p, r, t: lmm.stiffness_matrix(p, r) + t * lmm.mass_matrix(p, r))
+    np.testing.assert_allclose(
+        np.asarray(shifted(points, rings, 0.1).todense()), sd + 0.1 * md, atol=1e-14
+    )
+    other = lmm.random_sphere(len(points), seed=3)
+    with pytest.raises(ValueError, match="different rings"):
+        s + lmm.mass_matrix(other, lmm.build_rings(other))
+    with pytest.raises(TypeError, match="scalars only"):
+        s * s
 
 
 def test_operators_exact_on_linear_fields(plane):

@@ -30,7 +30,9 @@ SYMMETRIZE = ("select", "average", "average-raw", "elements")
 class RingMatrix:
     """An ``N x N`` sparse matrix on the ring neighbour pattern (a JAX pytree), symmetric (the
     library builds no other). ``A @ x``, ``x @ A``, ``A.T``, ``c * A`` for a scalar ``c`` and
-    ``A + B`` or ``A - B`` of matrices of the same rings are differentiable and jit-able.
+    ``A + B`` or ``A - B`` of matrices of the same rings are differentiable and jit-able (a sum
+    refuses two patterns that differ; traced ones, of matrices passed into ``jit``, are not
+    compared).
 
     Attributes:
         diagonal: ``(N,)`` the diagonal.
@@ -111,11 +113,14 @@ class RingMatrix:
         """``A + B`` on the same rings (``S + t M``, say); differentiable."""
         if not isinstance(other, RingMatrix):
             return NotImplemented
+        # Traced patterns (matrices passed into a jitted function) cannot be compared: of
+        # the same shape they are taken to be the same rings.
+        traced = isinstance(self.columns, jax.core.Tracer) or isinstance(
+            other.columns, jax.core.Tracer
+        )
         same = other.columns is self.columns or (
             other.columns.shape == self.columns.shape
-            and not isinstance(self.columns, jax.core.Tracer)
-            and not isinstance(other.columns, jax.core.Tracer)
-            and bool(np.array_equal(np.asarray(self.columns), np.asarray(other.columns)))
+            and (traced or bool(np.array_equal(self.columns, other.columns)))
         )
         if not same:
             raise ValueError(

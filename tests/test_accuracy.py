@@ -244,6 +244,9 @@ def test_ring_matrix_algebra(ico10):
     np.testing.assert_allclose(
         np.asarray(shifted(points, rings, 0.1).todense()), sd + 0.1 * md, atol=1e-14
     )
+    # And with the matrices themselves the arguments (their patterns traced, not compared).
+    summed = jax.jit(lambda a, b: (a + 0.1 * b) @ x)(s, m)
+    np.testing.assert_allclose(np.asarray(summed), (sd + 0.1 * md) @ x, atol=1e-12)
     other = lmm.random_sphere(len(points), seed=3)
     with pytest.raises(ValueError, match="different rings"):
         s + lmm.mass_matrix(other, lmm.build_rings(other))

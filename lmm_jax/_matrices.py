@@ -115,13 +115,9 @@ class RingMatrix:
             return NotImplemented
         # Traced patterns (matrices passed into a jitted function) cannot be compared: of
         # the same shape they are taken to be the same rings.
-        traced = isinstance(self.columns, jax.core.Tracer) or isinstance(
-            other.columns, jax.core.Tracer
-        )
-        same = other.columns is self.columns or (
-            other.columns.shape == self.columns.shape
-            and (traced or bool(np.array_equal(self.columns, other.columns)))
-        )
+        a, b = self.columns, other.columns
+        traced = isinstance(a, jax.core.Tracer) or isinstance(b, jax.core.Tracer)
+        same = a.shape == b.shape and (a is b or traced or bool(np.array_equal(a, b)))
         if not same:
             raise ValueError(
                 "RingMatrix sum of matrices on different rings (their neighbour patterns "
@@ -240,7 +236,7 @@ def mass_matrix(points: jax.Array, rings: Rings, lumped: bool = False) -> RingMa
     """
     points = _validate.kernel_points(points, rings)
     # The caller's neighbour array, not the kernel's copy: matrices of the same rings then
-    # share it, which is how a sum checks their pattern (under jit too).
+    # share it, and a sum need not compare their patterns.
     return dataclasses.replace(
         _mass(points, rings, _validate.flag("lumped", lumped)), columns=rings.neighbors
     )

@@ -435,8 +435,9 @@ def _sources(sources, points, rings: Rings) -> tuple[np.ndarray, jax.Array]:
         targets = arr.reshape(-1, rings.dim)
         if not np.isfinite(targets).all():
             raise ValueError("source points must be finite")
-        if not isinstance(points, jax.core.Tracer):
-            _check_on_surface(np.asarray(points), rings, targets)
+        value = _validate.concrete(points)  # also under grad (not one of a vmapped batch)
+        if value is not None and np.ndim(value) == 2:
+            _check_on_surface(np.asarray(value), rings, targets)
         return np.zeros(n_points, bool), jnp.asarray(targets, points.dtype)
     if arr.dtype == np.bool_ or not (
         np.issubdtype(arr.dtype, np.integer) or isinstance(sources, numbers.Integral)

@@ -326,10 +326,12 @@ def coupled_components(points: jax.Array, rings: Rings, symmetrize: str) -> int:
     entries), for checks before a solve: ``rings.n_components`` unless ``symmetrize`` is
     ``"select"``, whose S can have more (eq. 25 drops every edge that only one end point has in
     its ring: on a sphere with radial noise of 2% of its radius, 5 of 1500 points had no
-    coupling left), or when ``points`` are traced and cannot be checked."""
-    if symmetrize != "select" or isinstance(points, jax.core.Tracer):
+    coupling left), or when ``points`` are traced by ``jit`` (or batched by ``vmap``) and cannot be
+    checked."""
+    value = _validate.concrete(points) if symmetrize == "select" else None
+    if value is None or np.ndim(value) != 2:  # (also under grad; not for a vmapped batch)
         return rings.n_components
-    graph = stiffness_matrix(points, rings, symmetrize).to_scipy()
+    graph = stiffness_matrix(np.asarray(value), rings, symmetrize).to_scipy()
     graph.eliminate_zeros()  # csgraph counts stored zeros as edges
     return int(csgraph.connected_components(graph, directed=False)[0])
 

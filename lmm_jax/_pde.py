@@ -331,7 +331,9 @@ def heat(
     info = jnp.finfo(points.dtype)
     # In the points' dtype, as the kernel sees it: a subnormal t compares as zero there
     # (XLA's CPU flushes them) and gave NaN everywhere, a float32 t past 3.4e38 inf.
-    if not isinstance(t, jax.core.Tracer) and not float(info.tiny) <= t <= float(info.max):
+    value = _validate.concrete(t)  # also under grad and vmap (a batch of t)
+    value = None if value is None else np.asarray(value, np.float64)
+    if value is not None and not np.all((value >= float(info.tiny)) & (value <= float(info.max))):
         raise ValueError(
             f"t must be positive and finite in the points' dtype {info.dtype} (from "
             f"{info.tiny:.3g} to {info.max:.3g}), got {t} (as t grows the flow tends to the "

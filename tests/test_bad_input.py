@@ -384,6 +384,17 @@ def test_rings_used_with_reordered_points(cloud):
     # Under jit the values are not inspected (the README says why): nothing to assert there.
 
 
+def test_value_checks_of_the_solvers_run_under_grad(cloud):
+    # heat's t and distance's source points were checked only when not a tracer at all.
+    rings = lmm.build_rings(cloud)
+    with pytest.raises(ValueError, match="t must be positive and finite"):
+        jax.grad(lambda t: lmm.heat(cloud, rings, cloud[:, 0], t)[3])(1e-320)
+    with pytest.raises(ValueError, match="on the sampled surface"):
+        jax.grad(lambda q: lmm.distance(q, rings, np.array([0.0, 0.0, 3.0]))[3])(jnp.asarray(cloud))
+    batch = jax.vmap(lambda t: lmm.heat(cloud, rings, cloud[:, 0], t)[3])(jnp.array([0.1, 0.2]))
+    assert np.isfinite(np.asarray(batch)).all()
+
+
 def test_float64_points_are_checked_as_float32_when_x64_is_off(cloud):
     # JAX computes float64 NumPy points in float32 then; checked against float64's range they
     # passed, and the results were inf (area at 1e20), 0 (at 1e-20) or NaN, silently.

@@ -703,6 +703,95 @@ def section_shapes(data_dir: Path) -> dict:
 # Speed and memory
 
 
+REUSED_N = 4000
+REUSED_MOTIONS = [
+    ("twist", (0.5, 1.0, 2.0, 3.0, 4.0)),
+    ("stretch", (1.5, 2.0, 3.0, 4.0)),
+    ("jitter", (0.1, 0.3, 0.5, 1.0)),
+]
+
+
+def moved(points: np.ndarray, motion: str, amount: float) -> np.ndarray:
+    """The unit sphere's points after a ``motion``: a twist of ``amount`` radians per unit
+    height about the z axis and a tangential jitter of ``amount`` times the mean spacing (both
+    keep the points on the sphere), or a stretch by ``amount`` along x and 1 / ``amount``
+    along z."""
+    if motion == "twist":
+        turn = amount * points[:, 2]
+        c, s = np.cos(turn), np.sin(turn)
+        x, y = points[:, 0], points[:, 1]
+        return np.stack([c * x - s * y, s * x + c * y, points[:, 2]], axis=1)
+    if motion == "stretch":
+        return points * np.array([amount, 1.0, 1.0 / amount])
+    spacing = np.sqrt(4 * np.pi / len(points))
+    noisy = points + amount * spacing * np.random.default_rng(1).standard_normal(points.shape)
+    return noisy / np.linalg.norm(noisy, axis=1, keepdims=True)
+
+
+def section_reused() -> dict:
+    import lmm_jax as lmm
+
+    points = lmm.random_sphere(REUSED_N, seed=0)
+    rings = lmm.build_rings(points)
+    own = lmm.ring_quality(points, rings)
+    raw, rows = [], []
+    for motion, amounts in REUSED_MOTIONS:
+        for amount in amounts:
+            q = moved(points, motion, amount)
+            fresh = lmm.build_rings(q)
+            quality = lmm.ring_quality(q, rings)
+            edges = int(quality.edges.sum())
+            r = dict(
+                motion=motion,
+                amount=amount,
+                non_delaunay=int(quality.non_delaunay.sum()) / edges,
+                folded=int(quality.folded.sum()),
+                triangles=int(rings.triangle_mask.sum()),
+                area=rel(float(lmm.area(q, rings)), float(lmm.area(q, fresh))),
+                eigs=float(
+                    np.max(
+                        np.abs(lmm.eigs(q, rings, 16)[0][1:] / lmm.eigs(q, fresh, 16)[0][1:] - 1)
+                    )
+                ),
+            )
+            raw.append(r)
+            rows.append(
+                [
+                    f"{motion} {amount:g}",
+                    pct(r["non_delaunay"], 1),
+                    r["folded"],
+                    pct(r["area"]),
+                    pct(r["eigs"]),
+                ]
+            )
+    text = [
+        "### 4b. Rings reused after the points move",
+        "",
+        f"`lmm.random_sphere({REUSED_N}, seed=0)` and its rings, then the points moved: a twist "
+        "of a radians per unit height about the z axis, a stretch by c along x and 1/c along z, "
+        "a tangential jitter of s times the mean spacing (seeded; twist and jitter keep the "
+        "points on the sphere). `lmm.ring_quality(moved, rings)` counts the ring edges that are "
+        "no longer locally Delaunay and the triangles folded against their ring; the last two "
+        "columns compare the old rings with rings built for the moved points: the relative "
+        "difference of the areas, and the largest relative difference of eigenvalues 1..15 "
+        f"(`lmm.eigs(points, rings, 16)`). On the unmoved points the rings have "
+        f"{int(own.non_delaunay.sum())} non-Delaunay edges of {int(own.edges.sum())} and "
+        f"{int(own.folded.sum())} folded triangles of {raw[0]['triangles']}.",
+        "",
+        md_table(
+            [
+                "motion",
+                "non-Delaunay edges",
+                "folded triangles",
+                "area: abs(old / rebuilt - 1)",
+                "eigenvalues 1..15: max abs(old / rebuilt - 1)",
+            ],
+            rows,
+        ),
+    ]
+    return {"key": "reused_rings", "markdown": "\n".join(text), "raw": raw}
+
+
 def vm_hwm_mib() -> float | None:
     """High-water RSS of this process image (``VmHWM``), MiB; reset by ``exec``."""
     try:
@@ -1265,6 +1354,7 @@ def main(argv=None) -> int:
         ("rl_diagnosis", section_rl_diagnosis),
         ("touching_spheres", section_touching),
         ("real_shapes", lambda: section_shapes(args.data)),
+        ("reused_rings", section_reused),
         ("speed", lambda: section_speed(args.quick)),
     ]
     sections = run_sections(steps)

@@ -16,7 +16,7 @@ from ._examples import (
     spot,
 )
 from ._geodesics import geodesic_path
-from ._geometry import TriangleGeometry, triangle_geometry
+from ._geometry import RingQuality, TriangleGeometry, ring_quality, triangle_geometry
 from ._integrals import area, integrate, pca_normals, volume
 from ._matrices import RingMatrix, mass_matrix, stiffness_matrix
 from ._operators import divergence, gradient, laplacian
@@ -50,6 +50,8 @@ __all__ = [
     "REPAIR_NEIGHBOR_FRAME",
     "TriangleGeometry",
     "triangle_geometry",
+    "RingQuality",
+    "ring_quality",
     "gradient",
     "divergence",
     "laplacian",

@@ -16,7 +16,7 @@ import jax.numpy as jnp
 from . import _validate
 from ._rings import Rings, unfolded
 
-__all__ = ["TriangleGeometry", "triangle_geometry"]
+__all__ = ["RingQuality", "TriangleGeometry", "ring_quality", "triangle_geometry"]
 
 
 class TriangleGeometry(NamedTuple):
@@ -224,3 +224,99 @@ def safe_divide(num: jax.Array, den: jax.Array) -> jax.Array:
     den = den.reshape(den.shape + (1,) * (num.ndim - den.ndim))
     ok = den != 0
     return jnp.where(ok, num / jnp.where(ok, den, 1.0), 0.0)
+
+
+class RingQuality(NamedTuple):
+    """How well the rings still fit the points; counts per ring, all ``(N,)`` int32.
+
+    Attributes:
+        non_delaunay: interior ring edges ``(i, j)`` (between two real, non-degenerate
+            triangles of the ring of ``i``) whose two angles opposite the edge sum to more
+            than pi: ``cot a + cot b < 0``, the weight of eq. 23 turned positive. Rings
+            rebuilt for these points would not keep such an edge.
+        folded: ring triangles turned more than 90 degrees against their ring, whose
+            oriented plane has a negative inner product with the sum of the ring's (the
+            ring has folded over itself and counts some area twice).
+        edges: the interior ring edges tested for ``non_delaunay``.
+    """
+
+    non_delaunay: jax.Array
+    folded: jax.Array
+    edges: jax.Array
+
+
+def _previous(x: jax.Array, mask: jax.Array) -> jax.Array:
+    """``x`` ``(N, T)`` of each ring's triangle before: slot ``t`` gets ``x[t - 1]``, slot 0
+    the last real triangle's (the one before it in a closed ring)."""
+    last = mask & ~jnp.concatenate([mask[:, 1:], jnp.zeros_like(mask[:, :1])], axis=1)
+    wrap = jnp.sum(jnp.where(last, x, jnp.zeros_like(x)), axis=1, keepdims=True)
+    return jnp.concatenate([wrap, x[:, :-1]], axis=1)
+
+
+@jax.jit
+def _quality(points: jax.Array, rings: Rings) -> RingQuality:
+    rings = unfolded(rings)
+    q = _parts(points, rings)
+    n_tri = rings.triangle_mask.shape[1]
+    first = jnp.arange(n_tri) == 0
+    # The edge (i, fan[t]) lies between the triangles t - 1 and t; at slot 0 only in a closed
+    # ring (its last triangle comes back to fan[0]).
+    mask = rings.triangle_mask
+    interior = q.valid & _previous(q.valid, mask) & (~first | ~rings.boundary[:, None])
+    # Opposite (i, fan[t]): the angle at k of triangle t and at j of triangle t - 1.
+    cot_t, cot_prev = q.cot(2), _previous(q.cot(1), mask)
+    # Cocircular neighbourhoods (grids) sum to zero up to rounding: not counted. Written as
+    # "not Delaunay" so that NaN coordinates under jit (not caught on entry) count, not pass.
+    tol = 64 * jnp.finfo(points.dtype).eps * (1 + jnp.abs(cot_t) + jnp.abs(cot_prev))
+    non_delaunay = interior & ~(cot_t + cot_prev >= -tol)
+    # Oriented planes as their 2 x 2 minors (the bivector e1 ^ e2), in the scaled units of
+    # _parts so that the products of four lengths stay in float32's range (signs only).
+    inv = 1.0 / q.scale
+    u1, u2 = [a * inv for a in q.e1], [b * inv for b in q.e2]
+    dim = len(u1)
+    minors = [
+        jnp.where(q.valid, u1[a] * u2[b] - u1[b] * u2[a], 0.0)
+        for a in range(dim)
+        for b in range(a + 1, dim)
+    ]
+    facing = sum(m * jnp.sum(m, axis=1, keepdims=True) for m in minors)
+    folded = q.valid & ~(facing >= 0)
+
+    def count(x):
+        return jnp.sum(x, axis=1, dtype=jnp.int32)
+
+    return RingQuality(count(non_delaunay), count(folded), count(interior))
+
+
+def ring_quality(points: jax.Array, rings: Rings) -> RingQuality:
+    """Whether rings built before still fit ``points``: when to rebuild them.
+
+    Connectivity is held fixed while the points move (see :func:`lmm_jax.build_rings`). After
+    large motions the rings no longer are the local Delaunay rings of the points, and then
+    fold over, and results drift from those of rebuilt rings, silently. This counts per ring
+    the interior edges that are no longer locally Delaunay (their opposite angles sum beyond
+    pi) and the triangles folded against their ring. Not in the paper.
+
+    Freshly built rings have none of either on spheres, hemispheres, grids, the flat torus
+    in R^4 and a sphere in R^10, and few on other clouds (an ellipsoid of 4000 random points:
+    2 non-Delaunay edges of 23986; spot: 26 of 17563 and 4 folded triangles; cheburashka: 116
+    of 40055 and 41, near sharp features and thin parts), since they are Delaunay in their
+    tangent planes, not on the surface: compare with the counts on the rings' own cloud.
+    Measured on 4000 random sphere points (``benchmarks/run.py``, section 4b): eigenvalues
+    1..15 with the old rings stayed within 0.08-0.12% of rebuilt rings' up to 10-13% of
+    non-Delaunay edges under a twist or a stretch, within 0.3-0.5% up to 16-19%, and were
+    4-50% off beyond 23%; folded triangles came with a tangential jitter, already at a tenth
+    of the spacing (556 of 23986, area 0.33% and eigenvalues 0.39% off), and at a twist of 4
+    radians (71, area 14% off). Rebuild when the fraction of non-Delaunay edges passes a few
+    percent or triangles fold.
+
+    Args:
+        points: ``(N, n)`` float32 or float64, the rings' cloud moved (connectivity fixed).
+        rings: from :func:`lmm_jax.build_rings`.
+
+    Returns:
+        :class:`RingQuality` of ``(N,)`` int32 counts; ``non_delaunay.sum() / edges.sum()``
+        is the fraction of non-Delaunay ring edges. jit- and vmap-able; counts, so not
+        differentiable. Padded and degenerate triangles are not counted.
+    """
+    return _quality(_validate.kernel_points(points, rings), rings)

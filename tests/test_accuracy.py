@@ -314,6 +314,71 @@ def test_triangle_geometry(ico10):
     np.testing.assert_allclose(np.einsum("td,td->t", hat[:, 1], e[:, 1]), 0.0, atol=1e-10)
 
 
+def _twisted(points, turns):
+    """``points`` twisted about the z axis by ``turns`` radians per unit height."""
+    c, s = np.cos(turns * points[:, 2]), np.sin(turns * points[:, 2])
+    x, y = points[:, 0], points[:, 1]
+    return np.stack([c * x - s * y, s * x + c * y, points[:, 2]], axis=1)
+
+
+@pytest.mark.parametrize(
+    "cloud",
+    [
+        lambda: lmm.icosphere(10),
+        lambda: lmm.random_sphere(2000, seed=3),
+        lambda: lmm.random_hemisphere(1500, seed=2),
+        lambda: lmm.planar_grid(20),
+        lambda: lmm.flat_torus(24),
+        lambda: lmm.embed(lmm.icosphere(8), 10),
+    ],
+)
+def test_fresh_rings_are_delaunay_and_unfolded(cloud):
+    points = cloud()
+    rings = lmm.build_rings(points)
+    quality = lmm.ring_quality(points, rings)
+    assert int(quality.non_delaunay.sum()) == 0
+    assert int(quality.folded.sum()) == 0
+    # Every ring triangle but the first of an open ring starts at an interior edge.
+    n_tri = np.asarray(rings.triangle_mask).sum(axis=1)
+    expected = np.where(np.asarray(rings.boundary), np.maximum(n_tri - 1, 0), n_tri)
+    np.testing.assert_array_equal(np.asarray(quality.edges), expected)
+
+
+def test_ring_quality_against_angles_and_normals(ellipsoid):
+    """Counts of a twisted ellipsoid against angles (arccos) and the normals of the ring
+    triangles (cross products), ring by ring; the twist shows in both."""
+    points, rings = ellipsoid
+    moved = _twisted(points, 3.0)
+    quality = lmm.ring_quality(moved, rings)
+    fan, mask = np.asarray(rings.fan), np.asarray(rings.triangle_mask)
+    closed = ~np.asarray(rings.boundary)
+
+    def angle(at, p, q):
+        u, v = p - at, q - at
+        return np.arccos(
+            np.sum(u * v, -1) / np.linalg.norm(u, axis=-1) / np.linalg.norm(v, axis=-1)
+        )
+
+    for i in range(len(points)):
+        m = int(mask[i].sum())
+        ring = moved[fan[i, : m + 1]]
+        centre = moved[i]
+        # Triangle t is (i, ring[t], ring[t + 1]); the edge (i, ring[t]) is shared by t - 1 and t.
+        opposite_k = angle(ring[1:], centre, ring[:-1])  # at ring[t + 1], opposite (i, ring[t])
+        opposite_j = angle(ring[:-1], centre, ring[1:])  # at ring[t], opposite (i, ring[t + 1])
+        sums = opposite_k[1:] + opposite_j[:-1]  # edges ring[1] .. ring[m - 1]
+        if closed[i]:
+            sums = np.append(sums, opposite_k[0] + opposite_j[-1])
+        assert int(quality.edges[i]) == sums.size
+        assert int(quality.non_delaunay[i]) == int((sums > np.pi).sum()), i
+        normals = np.cross(ring[:-1] - centre, ring[1:] - centre)
+        folded = normals @ normals.sum(axis=0) < 0
+        assert int(quality.folded[i]) == int(folded.sum()), i
+    total = quality.non_delaunay.sum() / quality.edges.sum()
+    assert 0.1 < float(total) < 0.4  # measured 0.22
+    assert int(quality.folded.sum()) > 0  # measured 7
+
+
 @pytest.mark.parametrize("dim", [3, 5])
 def test_sliver_cotangents(ellipsoid, dim):
     """Thin triangles (cotangents up to 93 here) in float32, against float64 from the same

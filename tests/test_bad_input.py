@@ -336,7 +336,7 @@ def test_normals_only_in_r3():
 def test_rings_used_with_a_different_cloud(cloud):
     rings = lmm.build_rings(cloud)
     other = lmm.random_sphere(301, seed=9)
-    for fun in (lmm.area, lmm.mass_matrix, lmm.triangle_geometry):
+    for fun in (lmm.area, lmm.mass_matrix, lmm.triangle_geometry, lmm.ring_quality):
         with pytest.raises(ValueError, match="rings were built for a cloud of shape"):
             fun(other, rings)
     with pytest.raises(ValueError, match="rings were built"):
@@ -354,6 +354,7 @@ def test_rings_used_with_reordered_points(cloud):
         lmm.area,
         lmm.mass_matrix,
         lmm.triangle_geometry,
+        lmm.ring_quality,
         lambda p, r: lmm.eigs(p, r, 3),
         lambda p, r: lmm.distance(p, r, 0),
         lambda p, r: lmm.geodesic_path(p, r, d, 5),
@@ -408,7 +409,7 @@ def test_float64_points_are_checked_as_float32_when_x64_is_off(cloud):
 
 def test_rings_of_the_wrong_type(cloud):
     for rings in (None, {}, cloud):
-        for fun in (lmm.area, lmm.volume, lmm.mass_matrix, lmm.triangle_geometry):
+        for fun in (lmm.area, lmm.volume, lmm.mass_matrix, lmm.triangle_geometry, lmm.ring_quality):
             with pytest.raises(TypeError, match="rings must be the Rings of lmm_jax.build_rings"):
                 fun(cloud, rings)
 

@@ -1,5 +1,7 @@
 """Invariance: translation, rotation, scale, point order, ambient dimension."""
 
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
@@ -145,3 +147,40 @@ def test_given_normals_move_with_the_points(reference, rng):
         a, v = _area_volume(moved, normals=turned)
         assert a == pytest.approx(area, rel=1e-6)
         assert v == pytest.approx(volume, rel=1e-6)
+
+
+def test_ring_quality_is_invariant_and_traceable(reference, rng):
+    """The counts of moved rings do not change under rigid motions, scaling, an embedding in
+    R^7 or float32, and are the same under jit and vmap."""
+    points = reference[0]
+    rings = lmm.build_rings(points)
+    c, s = np.cos(2.0 * points[:, 2]), np.sin(2.0 * points[:, 2])  # a twist about z
+    twisted = np.stack(
+        [c * points[:, 0] - s * points[:, 1], s * points[:, 0] + c * points[:, 1], points[:, 2]],
+        axis=1,
+    )
+    base = lmm.ring_quality(twisted, rings)
+    assert int(base.non_delaunay.sum()) > 0.1 * int(base.edges.sum())  # measured 18%
+    moved = 3.7 * twisted @ _rotation(rng).T + 1e3 * rng.standard_normal(3)
+    for q in (
+        lmm.ring_quality(moved, rings),
+        lmm.ring_quality(
+            lmm.embed(twisted, 7, seed=2), lmm.build_rings(lmm.embed(points, 7, seed=2))
+        ),
+        jax.jit(lmm.ring_quality)(twisted, rings),
+    ):
+        for a, b in zip(q, base, strict=True):
+            np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    batch = jax.vmap(lmm.ring_quality, in_axes=(0, None))(jnp.stack([points, twisted]), rings)
+    for row, q in enumerate((lmm.ring_quality(points, rings), base)):
+        np.testing.assert_array_equal(
+            np.asarray(batch.non_delaunay[row]), np.asarray(q.non_delaunay)
+        )
+    # float32: a near-tie or two may fall the other way (none here).
+    q32 = lmm.ring_quality(twisted.astype(np.float32), rings)
+    assert abs(int(q32.non_delaunay.sum()) - int(base.non_delaunay.sum())) <= 2
+    assert q32.folded.dtype == np.int32
+    # NaN coordinates under jit (not inspected there) count against the rings, never for them.
+    bad = twisted.copy()
+    bad[0] = np.nan
+    assert int(jax.jit(lmm.ring_quality)(bad, rings).folded[0]) > 0

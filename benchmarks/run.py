@@ -1310,7 +1310,9 @@ def report_header(
         + ", ".join(f"{k} {val}" for k, val in info["versions"].items())
         + f"; lmm_jax git {info['git_commit']}.",
         "",
-        "Section times: " + ", ".join(f"{s['key']} {s['seconds']:.0f} s" for s in sections) + ".",
+        "Section times: "
+        + ", ".join(f"{s['key']} {s['seconds']:.0f} s" for s in sections if "seconds" in s)
+        + ".",  # (not the targets table, assembled from the others)
     ]
 
 

@@ -39,11 +39,22 @@ class RingMatrix:
         offdiag: ``(N, J)`` the entry ``(i, neighbors[i, s])`` at ``[i, s]``, zero on padding;
             ``None`` for a diagonal matrix (the lumped mass matrix).
         columns: ``(N, J)`` int32, ``Rings.neighbors``.
+        zero_row_sums: static; true where the diagonal is minus the off-diagonal row sums (the
+            stiffness matrix, and sums and multiples of such). Products then take differences,
+            ``(A x)_i = sum_j a_ij (x_j - x_i)``, which keeps float32 gradients right where
+            points nearly coincide. Through ``a_ii x_i + sum_j a_ij x_j``, the derivative by an
+            entry, ``x_j - x_i`` times the product's cotangent, came out as the difference of
+            two products of the size of ``x``, against entries whose own derivatives grow as
+            the inverse square of the short edge: on 1500 i.i.d. ellipsoid points (the closest
+            pair 0.3% of the spacing apart) the gradient of ``x^T S x`` was 7.6% off float64's
+            in norm and that of lambda_1 23% (4.4 times too large at the worst point); now
+            3e-5 and 4e-5.
     """
 
     diagonal: jax.Array
     offdiag: jax.Array | None
     columns: jax.Array
+    zero_row_sums: bool = dataclasses.field(default=False, metadata=dict(static=True))
 
     __repr__ = fields_repr
     __array_ufunc__ = None  # NumPy defers to the operators below (x @ A, c * A)
@@ -79,11 +90,12 @@ class RingMatrix:
             )
         x = _validate.point_field("x", x, self.shape[0], self.diagonal.dtype, finite=False)
         d = self.diagonal.reshape(self.diagonal.shape + (1,) * (x.ndim - 1))
-        out = d * x
-        if self.offdiag is not None:
-            w = self.offdiag.reshape(self.offdiag.shape + (1,) * (x.ndim - 1))
-            out = out + jnp.sum(w * x[self.columns], axis=1)
-        return out
+        if self.offdiag is None:
+            return d * x
+        w = self.offdiag.reshape(self.offdiag.shape + (1,) * (x.ndim - 1))
+        if self.zero_row_sums:  # see the attribute (padding: x_i - x_i = 0)
+            return jnp.sum(w * (x[self.columns] - x[:, None]), axis=1)
+        return d * x + jnp.sum(w * x[self.columns], axis=1)
 
     __matmul__ = matvec
 
@@ -105,7 +117,7 @@ class RingMatrix:
                 "A @ x, for an entrywise product convert both, e.g. to_bcoo()"
             )
         off = None if self.offdiag is None else c * self.offdiag
-        return RingMatrix(c * self.diagonal, off, self.columns)
+        return RingMatrix(c * self.diagonal, off, self.columns, self.zero_row_sums)
 
     __rmul__ = __mul__
 
@@ -127,7 +139,8 @@ class RingMatrix:
             off = self.offdiag if other.offdiag is None else other.offdiag
         else:
             off = self.offdiag + other.offdiag
-        return RingMatrix(self.diagonal + other.diagonal, off, self.columns)
+        zero = self.zero_row_sums and other.zero_row_sums
+        return RingMatrix(self.diagonal + other.diagonal, off, self.columns, zero)
 
     def __sub__(self, other: RingMatrix) -> RingMatrix:
         """``A - B`` on the same rings."""
@@ -360,4 +373,4 @@ def _stiffness(points: jax.Array, rings: Rings, symmetrize: str) -> RingMatrix:
         at = a.reshape(-1)[rings.twin]
         off = jnp.where((a <= 0) & (at <= 0), jnp.maximum(a, at), jnp.minimum(a, at))
     off = jnp.where(rings.neighbor_mask, off, 0.0)
-    return RingMatrix(-jnp.sum(off, axis=1), off, rings.neighbors)
+    return RingMatrix(-jnp.sum(off, axis=1), off, rings.neighbors, zero_row_sums=True)

@@ -4,6 +4,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from scipy.spatial import cKDTree
 
 import lmm_jax as lmm
 
@@ -115,6 +116,34 @@ def test_float32_far_from_unit_scale(ellipsoid):
         g32 = np.asarray(jax.grad(loss)(jnp.asarray(points * scale, jnp.float32)), np.float64)
         g64 = np.asarray(jax.grad(loss)(jnp.asarray(points * scale)))
         assert np.linalg.norm(g32 - g64) <= 1e-4 * np.linalg.norm(g64)
+
+
+def test_float32_gradients_at_a_near_duplicate_point():
+    """A point 0.3% of the way to its nearest neighbour, as i.i.d. samples have. Through
+    ``a_ii x_i + sum_j a_ij x_j`` the stiffness products' derivatives came out of differences
+    of products of the size of x: float32 gradients were 15-31% off float64's here (23 times
+    too large at the worst point of a 1500-point cloud); from ``a_ij (x_j - x_i)`` they are
+    within 5e-4."""
+    points = lmm.random_ellipsoid(400, seed=9)
+    nearest = cKDTree(points).query(points[0], k=2)[1][1]
+    points = np.vstack([points, points[0] + 0.003 * (points[nearest] - points[0])])
+    rings = lmm.build_rings(points)
+    f = np.sin(3 * points[:, 0])
+    losses = {
+        "energy": lambda q, f: jnp.sum(f * (lmm.stiffness_matrix(q, rings, "elements") @ f)),
+        "eigenvalue": lambda q, f: lmm.eigs(q, rings, 3)[0][1],
+        "poisson": lambda q, f: jnp.sum(lmm.poisson(q, rings, f) ** 2),
+        "heat": lambda q, f: jnp.sum(lmm.heat(q, rings, f, 0.05) ** 2),
+    }
+    for name, loss in losses.items():
+        g64, g32 = (
+            np.asarray(
+                jax.grad(loss)(jnp.asarray(points, dtype), jnp.asarray(f, dtype)), np.float64
+            )
+            for dtype in (jnp.float64, jnp.float32)
+        )
+        error = np.linalg.norm(g32 - g64) / np.linalg.norm(g64)
+        assert error < 2e-3, (name, error)  # measured 1.3e-5 .. 5e-4
 
 
 def test_float64_gradients_over_the_documented_range():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._validate import integer
+from ._validate import flag, host_points, integer, real
 
 __all__ = [
     "icosphere",
@@ -14,7 +14,15 @@ __all__ = [
     "random_hemisphere",
     "planar_grid",
     "embed",
+    "spot",
 ]
+
+# Sizes of the example clouds: a surface needs 4 points; the bounds keep a typo (an extra
+# zero or three) from asking for terabytes.
+_MIN_POINTS, _MAX_POINTS = 4, 10**9
+_MAX_GRID = int(_MAX_POINTS**0.5)  # m x m grids
+_MAX_NU = int(((_MAX_POINTS - 2) / 10) ** 0.5)  # 10 nu^2 + 2 points
+_MAX_DIM = 1000  # embed's random orthogonal matrix is dim x dim
 
 
 def _icosahedron() -> tuple[np.ndarray, np.ndarray]:
@@ -49,8 +57,8 @@ def icosphere(nu: int, *, return_faces: bool = False):
     With ``return_faces=True`` also returns the grid's own triangles, ``(20 * nu**2, 3)``
     int64, oriented outward.
     """
-    if isinstance(nu, bool) or not isinstance(nu, (int, np.integer)) or nu < 1:
-        raise TypeError(f"nu must be a positive integer, got {nu!r}")
+    nu = integer("nu", nu, 1, _MAX_NU)
+    return_faces = flag("return_faces", return_faces)
     v, f = _icosahedron()
     a, b = np.meshgrid(np.arange(nu + 1), np.arange(nu + 1), indexing="ij")
     keep = a + b <= nu
@@ -84,13 +92,9 @@ def icosphere(nu: int, *, return_faces: bool = False):
     return points, faces
 
 
-# Sizes of the example clouds: a surface needs 4 points; the bounds above keep a typo (an
-# extra zero or three) from asking for terabytes.
-_MIN_POINTS, _MAX_POINTS, _MAX_GRID = 4, 10**9, 10**5
-
-
 def _rng(seed) -> np.random.Generator:
-    return np.random.default_rng(seed)
+    """NumPy's generator for ``seed``: ``None`` (fresh entropy) or a non-negative integer."""
+    return np.random.default_rng(None if seed is None else integer("seed", seed, 0, 2**63 - 1))
 
 
 def random_sphere(n: int, *, seed: int | None = 0) -> np.ndarray:
@@ -118,9 +122,13 @@ def random_hemisphere(n: int, n_rim: int | None = None, *, seed: int | None = 0)
 def random_ellipsoid(n: int, axes=(1.0, 0.8, 0.6), *, seed: int | None = 0) -> np.ndarray:
     """``n`` random points on the ellipsoid with semi-axes ``axes`` (the sphere's uniform
     points, stretched; not uniform on the ellipsoid), float64 ``(n, 3)``."""
-    axes = np.asarray(axes, dtype=np.float64)
-    if axes.shape != (3,) or not (np.isfinite(axes).all() and (axes > 0).all()):
-        raise ValueError(f"axes must be three positive finite semi-axes, got {axes.tolist()}")
+    try:
+        arr = np.asarray(axes)
+    except (TypeError, ValueError):  # ragged sequences
+        arr = np.zeros(0)
+    if arr.shape != (3,) or arr.dtype.kind not in "fiu" or not np.all(np.isfinite(arr) & (arr > 0)):
+        raise ValueError(f"axes must be three positive finite semi-axes, got {axes!r}")
+    axes = arr.astype(np.float64)
     return random_sphere(n, seed=seed) * axes
 
 
@@ -147,10 +155,14 @@ def planar_grid(m: int, dim: int = 3) -> np.ndarray:
 
 def embed(points: np.ndarray, dim: int, *, seed: int | None = 0, shift: float = 1.0) -> np.ndarray:
     """Embed a cloud isometrically in R^dim: pad with zeros, apply a random orthogonal matrix
-    and a random translation of size ``shift`` (the paper's R^10 experiments)."""
-    points = np.asarray(points, dtype=np.float64)
-    if dim < points.shape[1]:
-        raise ValueError(f"dim must be at least the cloud's dimension {points.shape[1]}, got {dim}")
+    and a random translation of size ``shift`` (the paper's R^10 experiments). ``points`` as
+    for :func:`lmm_jax.build_rings`; ``dim`` from the cloud's own dimension to 1000; returns
+    float64 ``(N, dim)``."""
+    points = host_points(points, "embed")
+    dim = integer("dim", dim, points.shape[1], max(_MAX_DIM, points.shape[1]))
+    shift = real("shift", shift)
+    if not np.isfinite(shift):
+        raise ValueError(f"shift must be finite, got {shift}")
     rng = _rng(seed)
     q, r = np.linalg.qr(rng.standard_normal((dim, dim)))
     q = q * np.sign(np.diag(r))
@@ -169,6 +181,7 @@ def spot(*, return_faces: bool = False):
     """
     from importlib.resources import files
 
+    return_faces = flag("return_faces", return_faces)
     with np.load(files("lmm_jax") / "data" / "spot.npz") as data:
         points = np.asarray(data["points"], dtype=np.float64)
         if not return_faces:

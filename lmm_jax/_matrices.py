@@ -100,9 +100,17 @@ class RingMatrix:
     __matmul__ = matvec
 
     def __rmatmul__(self, x: jax.Array) -> jax.Array:
-        """``x @ A``, which is ``A @ x``: the library's matrices are symmetric (eq. 14-15,
-        24-25)."""
-        return self.matvec(x)
+        """``x @ A`` for ``x`` of shape ``(N,)`` or ``(..., m, N)``: ``A @ x`` along ``x``'s
+        last axis, since the library's matrices are symmetric (eq. 14-15, 24-25)."""
+        if not hasattr(x, "shape") or isinstance(x, RingMatrix):
+            x = np.asarray(x)
+        if x.ndim < 2:
+            return self.matvec(x)
+        # A product over the last axis (it was the first, so a square x got A x for x A).
+        n = self.shape[0]
+        if x.shape[-1] != n:
+            raise ValueError(f"x @ A needs x of shape (..., {n}), got {x.shape}")
+        return jnp.moveaxis(self.matvec(jnp.moveaxis(jnp.asarray(x), -1, 0)), 0, -1)
 
     @property
     def T(self) -> RingMatrix:  # noqa: N802 - NumPy's name
@@ -111,11 +119,12 @@ class RingMatrix:
 
     def __mul__(self, c) -> RingMatrix:
         """``c * A`` for a scalar ``c`` (a traced one too); differentiable."""
-        if isinstance(c, RingMatrix) or jnp.ndim(c) != 0:
+        if isinstance(c, (RingMatrix, list, tuple)) or getattr(c, "ndim", 0) != 0:
             raise TypeError(
                 "a RingMatrix is multiplied by scalars only; for a product with a vector use "
                 "A @ x, for an entrywise product convert both, e.g. to_bcoo()"
             )
+        c = _validate.real("c", c)  # not a bool, a string or a complex number
         off = None if self.offdiag is None else c * self.offdiag
         return RingMatrix(c * self.diagonal, off, self.columns, self.zero_row_sums)
 

@@ -180,8 +180,9 @@ def _check_converged(name, tol, maxiter, n_points, residual) -> None:
         _report(name, tol, maxiter, residual)
 
 
-def _check_solver(tol: float | None, maxiter: int | None, dtype) -> float:
-    """Validate the CG settings; ``tol=None`` is 1e-10 in float64 and 1e-5 in float32."""
+def _check_solver(tol: float | None, maxiter: int | None, dtype) -> tuple[float, int | None]:
+    """Validate the CG settings, returned as the plain Python numbers that the jitted solves
+    take as static arguments; ``tol=None`` is 1e-10 in float64 and 1e-5 in float32."""
     if tol is None:
         tol = 1e-10 if jnp.dtype(dtype) == jnp.float64 else 1e-5
     if isinstance(tol, jax.core.Tracer):
@@ -192,9 +193,9 @@ def _check_solver(tol: float | None, maxiter: int | None, dtype) -> float:
     tol = _validate.real("tol", tol)
     if not 0 < tol < 1:
         raise ValueError(f"tol must be in (0, 1), got {tol}")
-    if maxiter is not None:
-        _validate.integer("maxiter", maxiter, 1, 10**9)
-    return float(tol)
+    if maxiter is not None:  # a 0-d array would reach jit unhashable
+        maxiter = _validate.integer("maxiter", maxiter, 1, 10**9)
+    return float(tol), maxiter
 
 
 def poisson(
@@ -241,7 +242,7 @@ def poisson(
     f = _validate.point_field("f", f, rings.n_points, points.dtype)
     if f.ndim != 1:
         raise ValueError(f"f must have shape ({rings.n_points},), got {f.shape}")
-    tol = _check_solver(tol, maxiter, points.dtype)
+    tol, maxiter = _check_solver(tol, maxiter, points.dtype)
     lumped = _validate.flag("lumped", lumped)
     symmetrize = check_symmetrize(symmetrize)
     if rings.n_components > 1:
@@ -325,7 +326,7 @@ def heat(
     if u0.ndim != 1:
         raise ValueError(f"u0 must have shape ({rings.n_points},), got {u0.shape}")
     steps = _validate.integer("steps", steps, 1, 10**6)
-    tol = _check_solver(tol, maxiter, points.dtype)
+    tol, maxiter = _check_solver(tol, maxiter, points.dtype)
     lumped = _validate.flag("lumped", lumped)
     t = _validate.real("t", t)
     info = jnp.finfo(points.dtype)
@@ -336,8 +337,8 @@ def heat(
     if value is not None and not np.all((value >= float(info.tiny)) & (value <= float(info.max))):
         raise ValueError(
             f"t must be positive and finite in the points' dtype {info.dtype} (from "
-            f"{info.tiny:.3g} to {info.max:.3g}), got {t} (as t grows the flow tends to the "
-            "M-weighted mean of u0)"
+            f"{info.tiny:.3g} to {info.max:.3g}), got {value.tolist()} (as t grows the flow "
+            "tends to the M-weighted mean of u0)"
         )
     symmetrize = check_symmetrize(symmetrize)
     u, residual = _heat(
@@ -360,7 +361,9 @@ def _heat(points, rings, u0, t, steps, lumped, symmetrize, tol, maxiter):
     # Scaled by 1 / (1 + dt) instead, a cloud of side 100 in float32 was 8e-4 off at t = 0.05
     # (CG started far from the solution, v / a), now 7e-5; at side 1e4, 1e-7.
     tau = t / steps / unit
-    a, b = 1.0 / (1.0 + tau), tau / (1.0 + tau)
+    # b as 1 / (1 + 1 / tau): tau / (1 + tau) was inf / inf, NaN, where tau overflows (t of
+    # 1e38 in float32); then a = 0 and b = 1, and the step gives the mean, as it tends to.
+    a, b = 1.0 / (1.0 + tau), 1.0 / (1.0 + 1.0 / tau)
 
     def operator(x):
         return a * (m @ x) + b * (s @ x + gauge(x))

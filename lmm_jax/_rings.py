@@ -2316,13 +2316,14 @@ def build_rings(
             else _validate.integer("k_max", k_max, 3, n_pts - 1)
         )
         k0 = min(_K_START, k_max)
-    elif k_max is not None:  # it would be ignored
-        raise ValueError(
-            f"k_max caps the adaptive K of k=None; with k={k!r} every point uses exactly k "
-            "neighbours: leave k_max=None, or give k=None to adapt up to k_max"
-        )
     else:
-        k0 = k_max = _validate.integer("k", k, 3, n_pts - 1)
+        k0 = _validate.integer("k", k, 3, n_pts - 1)
+        if k_max is not None:  # it would be ignored
+            raise ValueError(
+                f"k_max caps the adaptive K of k=None; with k={k0} every point uses exactly k "
+                "neighbours: leave k_max=None, or give k=None to adapt up to k_max"
+            )
+        k_max = k0
     kp = min(_K_START if k is None else k0, max(n_pts // 2, 2))
     kp = _validate.integer("k_pca", kp if k_pca is None else k_pca, 2, n_pts - 1)
 

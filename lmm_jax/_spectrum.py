@@ -599,11 +599,16 @@ def eigs(
                 "method='jax-lobpcg' needs the lumped mass matrix (lumped=True, the default): "
                 "the consistent one would need a solve with M in every step; use 'sparse'"
             )
-        if k > rings.n_points // 3 - 10:
+        most = rings.n_points // 3 - 10
+        if k > most:
+            what = (
+                f"k must be at most N / 3 - 10 = {most} with method='jax-lobpcg', got {k}"
+                if most > 0
+                else f"method='jax-lobpcg' needs 33 points or more, got {rings.n_points}"
+            )
             raise ValueError(
-                f"k must be at most N / 3 - 10 = {rings.n_points // 3 - 10} with "
-                "method='jax-lobpcg' (its search space holds three blocks of k + 10 vectors); "
-                "use 'dense' or 'jax-dense'"
+                f"{what} (its search space holds three blocks of k + 10 vectors); use 'dense' "
+                "or 'jax-dense'"
             )
     if rings.n_components > 1:
         warnings.warn(

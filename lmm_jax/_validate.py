@@ -340,7 +340,15 @@ def point_field(name: str, values, n_points: int, dtype, *, finite: bool = True)
             f"{name} contains NaN or infinite values at {np.count_nonzero(bad)} points "
             f"(first: {_first_bad(bad)}); give every point a finite value"
         )
-    return jnp.asarray(values, dtype=jnp.result_type(dtype, jnp.float32))
+    target = jnp.result_type(dtype, jnp.float32)
+    largest = float(jnp.finfo(target).max)
+    if big is not None and big > largest:  # the cast would make it inf
+        raise ValueError(
+            f"{name} has values of magnitude up to {big:.3g}, beyond the points' dtype "
+            f"{np.dtype(target).name} (at most {largest:.3g}); rescale the field (the "
+            "operators are linear in it), or use float64 points"
+        )
+    return jnp.asarray(values, dtype=target)
 
 
 def nan_unless_finite(x, *data):

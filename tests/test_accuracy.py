@@ -231,6 +231,11 @@ def test_ring_matrix_algebra(ico10):
     x = np.random.default_rng(0).standard_normal(points.shape[0])
     np.testing.assert_allclose(np.asarray(x @ s), x @ sd, atol=1e-12)
     np.testing.assert_allclose(np.asarray(jnp.asarray(x) @ m), x @ md, atol=1e-15)
+    # Rows of a block multiply from the left (a square block came out as A @ X, not X @ A).
+    block = np.random.default_rng(1).standard_normal((2, len(x), len(x)))
+    np.testing.assert_allclose(np.asarray(block @ m), block @ md, atol=1e-14)
+    with pytest.raises(ValueError, match=r"x @ A needs x of shape \(\.\.\., 1002\)"):
+        np.ones((len(x), 3)) @ m  # (N, 3) @ (N, N): NumPy refuses it too
     assert s.T is s
     for combined, dense in (
         (s + 0.1 * m, sd + 0.1 * md),
@@ -252,6 +257,10 @@ def test_ring_matrix_algebra(ico10):
         s + lmm.mass_matrix(other, lmm.build_rings(other))
     with pytest.raises(TypeError, match="scalars only"):
         s * s
+    for c in (True, 1j, "2", None):
+        with pytest.raises(TypeError, match="c must be a real number"):
+            c * s
+    assert (2.0 * s - s).zero_row_sums and not (s + m).zero_row_sums
 
 
 def test_operators_exact_on_linear_fields(plane):

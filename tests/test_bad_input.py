@@ -602,3 +602,61 @@ def test_example_clouds_refuse_sizes_no_function_takes(make, error, match):
     """They had returned clouds of 1-3 points, or failed inside NumPy (IndexError)."""
     with pytest.raises(error, match=match):
         make()
+
+
+def test_example_generators_refuse_bad_arguments():
+    # They raised NumPy's own errors (not naming the argument), asked for terabytes, or
+    # silently took a bool for an integer or a truthy string for a flag.
+    cases = [
+        (lambda: lmm.icosphere(0), ValueError, "nu must be in"),
+        (lambda: lmm.icosphere(10**5), ValueError, "nu must be in"),
+        (lambda: lmm.icosphere(3, return_faces="no"), TypeError, "return_faces must be True"),
+        (lambda: lmm.spot(return_faces=1), TypeError, "return_faces must be True"),
+        (lambda: lmm.random_sphere(10, seed=-1), ValueError, "seed must be in"),
+        (lambda: lmm.random_sphere(10, seed=True), TypeError, "seed must be an integer"),
+        (lambda: lmm.random_sphere(10, seed=2.0), TypeError, "seed must be an integer"),
+        (lambda: lmm.random_ellipsoid(10, axes="abc"), ValueError, "axes must be three"),
+        (lambda: lmm.random_ellipsoid(10, axes=[1j, 1, 1]), ValueError, "axes must be three"),
+        (lambda: lmm.random_ellipsoid(10, axes=(True,) * 3), ValueError, "axes must be three"),
+        (lambda: lmm.planar_grid(10**5), ValueError, "m must be in"),
+        (lambda: lmm.embed(lmm.icosphere(2), 3.0), TypeError, "dim must be an integer"),
+        (lambda: lmm.embed(lmm.icosphere(2), 10**6), ValueError, "dim must be in"),
+        (lambda: lmm.embed(lmm.icosphere(2), 5, shift=np.nan), ValueError, "shift must be"),
+        (lambda: lmm.embed(np.zeros(5), 5), ValueError, "points must have shape"),
+    ]
+    for call, error, message in cases:
+        with pytest.raises(error, match=message):
+            call()
+    assert lmm.icosphere(np.int64(2)).shape == (42, 3)
+    assert lmm.random_sphere(10, seed=np.array(3)).shape == (10, 3)
+
+
+def test_solver_and_option_arguments(cloud):
+    rings = lmm.build_rings(cloud)
+    z = cloud[:, 2]
+    # maxiter as a 0-d array reached jit unhashable (JAX's "Non-hashable static arguments").
+    u = lmm.poisson(cloud, rings, z, maxiter=np.array(500))
+    np.testing.assert_array_equal(
+        np.asarray(u), np.asarray(lmm.poisson(cloud, rings, z, maxiter=500))
+    )
+    assert lmm.heat(cloud, rings, z, 0.1, maxiter=jnp.array(500)).shape == z.shape
+    # A float32 cloud with a float64 field beyond float32's range: the cast made it inf, and
+    # the results NaN (integrate blamed an overflow "from finite values").
+    p32 = cloud.astype(np.float32)
+    for call in (lmm.laplacian, lmm.integrate, lmm.poisson):
+        with pytest.raises(ValueError, match="beyond the points' dtype float32"):
+            call(p32, rings, z * 1e39)
+    # A t so large that t / steps overflows in M's units: the mean, as the flow tends to (NaN).
+    m = lmm.mass_matrix(cloud, rings)
+    mean = float(jnp.sum(m @ z) / m.sum())
+    np.testing.assert_allclose(np.asarray(lmm.heat(p32, rings, z, 1e38)), mean, atol=1e-6)
+    np.testing.assert_allclose(np.asarray(lmm.heat(cloud, rings, z, 1e308)), mean, atol=1e-12)
+    # A traced t's message shows the values, not the tracer.
+    with pytest.raises(ValueError, match=r"got \[0.1, -1.0\]"):
+        jax.vmap(lambda t: lmm.heat(cloud, rings, z, t))(jnp.array([0.1, -1.0]))
+    # k is checked before it is quoted in the k_max message.
+    with pytest.raises(TypeError, match="k must be an integer"):
+        lmm.build_rings(cloud, "x", k_max=20)
+    tiny = lmm.icosphere(1)
+    with pytest.raises(ValueError, match="needs 33 points or more, got 12"):
+        lmm.eigs(tiny, lmm.build_rings(tiny), 2, method="jax-lobpcg")

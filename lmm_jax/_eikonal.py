@@ -439,6 +439,10 @@ def _sources(sources, points, rings: Rings) -> tuple[np.ndarray, jax.Array]:
         if value is not None and np.ndim(value) == 2:
             _check_on_surface(np.asarray(value), rings, targets)
         return np.zeros(n_points, bool), jnp.asarray(targets, points.dtype)
+    if arr.dtype == np.bool_ and arr.shape == (n_points,):
+        raise TypeError(
+            "sources must be point indices, not a mask over the points: pass np.flatnonzero(mask)"
+        )
     if arr.dtype == np.bool_ or not (
         np.issubdtype(arr.dtype, np.integer) or isinstance(sources, numbers.Integral)
     ):

@@ -2305,6 +2305,8 @@ def build_rings(
     """
     pts = _validate.host_points(points)
     n_pts, dim = pts.shape
+    # Before the neighbour search (at 300k points 1.5 s went before a bad normals was seen).
+    given = None if normals is None else _validate.host_normals(normals, pts.shape)
     separate_gaps = _validate.flag("separate_gaps", separate_gaps)
     allow_isolated = _validate.flag("allow_isolated", allow_isolated)
     verbose = _validate.flag("verbose", verbose)
@@ -2404,7 +2406,7 @@ def build_rings(
                 "a larger k_pca"
             )
     else:
-        given = _validate.host_normals(normals, pts.shape)[order]
+        given = given[order]
         frames = _normal_frames(given)
 
     def rebuild(todo, facing=None, cos_min=_FACING, exterior=False, cap=k_max):

@@ -106,8 +106,11 @@ def host_normals(normals, shape: tuple[int, int]) -> np.ndarray:
 
 
 def flag(name: str, value) -> bool:
-    """A boolean option: ``True`` or ``False`` (NumPy's too). Anything else is refused, since
-    a string such as ``"False"`` is truthy and would silently choose the other branch."""
+    """A boolean option: ``True`` or ``False`` (NumPy's too, and 0-d boolean arrays). Anything
+    else is refused, since a string such as ``"False"`` is truthy and would silently choose the
+    other branch."""
+    if isinstance(value, np.ndarray) and value.shape == () and value.dtype == np.bool_:
+        value = value[()]
     if not isinstance(value, (bool, np.bool_)):
         raise TypeError(f"{name} must be True or False, got {value!r} ({type(value).__name__})")
     return bool(value)
@@ -179,6 +182,10 @@ def kernel_points(points, rings, ranges=None, label: str = "the {dtype} kernels'
     magnitude only when the values are concrete, since a traced value cannot be inspected.
     ``ranges`` narrows ``_KERNEL_RANGE`` for a kernel that needs it (named by ``label``).
     """
+    from ._rings import Rings  # here: see check_rings
+
+    if isinstance(points, Rings):
+        raise TypeError("points come first: call f(points, rings), not f(rings, points)")
     if not hasattr(points, "shape") or not hasattr(points, "dtype"):
         points = np.asarray(points)
     check_dtype("points", points.dtype, allow_int=False)

@@ -660,3 +660,19 @@ def test_solver_and_option_arguments(cloud):
     tiny = lmm.icosphere(1)
     with pytest.raises(ValueError, match="needs 33 points or more, got 12"):
         lmm.eigs(tiny, lmm.build_rings(tiny), 2, method="jax-lobpcg")
+
+
+def test_swapped_arguments_masks_and_deferred_checks(cloud):
+    rings = lmm.build_rings(cloud)
+    with pytest.raises(TypeError, match="points come first"):
+        lmm.area(rings, cloud)
+    with pytest.raises(TypeError, match="np.flatnonzero"):
+        lmm.distance(cloud, rings, np.arange(len(cloud)) < 3)
+    assert lmm.mass_matrix(cloud, rings, lumped=np.array(True)).offdiag is None
+    # Bad normals are refused before the neighbour search, not after it.
+    calls = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setattr(lmm._rings, "cKDTree", lambda *a, **k: calls.append(1))
+        with pytest.raises(ValueError, match="normals must have the points' shape"):
+            lmm.build_rings(cloud, normals=np.ones((3, 3)))
+    assert not calls

@@ -71,6 +71,7 @@ import math
 import os
 import sys
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 
 import jax
@@ -2249,7 +2250,9 @@ def build_rings(
             data (NumPy or a concrete JAX array); not differentiable, and not traceable.
         k: neighbours per point. ``None`` (default) adapts per point: start at 12 and double
             where the ring is open or not certain, up to ``k_max``. An integer uses exactly that
-            many neighbours everywhere (the paper's fixed K), in ``[3, N - 1]``.
+            many neighbours everywhere (the paper's fixed K), in ``[3, N - 1]``; a warning
+            says how many rings it leaves uncertain (with k=12, 1816 of 4000 i.i.d. sphere
+            points, and 16% of the area missing; none on the paper's grids).
         k_pca: neighbours of the PCA tangent estimate (eq. 1); default ``min(12, N // 2)``,
             or ``min(k, N // 2)`` when ``k`` is given. (A neighbourhood of all the others has
             no plane: the 12 vertices of an icosahedron, or a cube's 8, came out with nearly
@@ -2527,9 +2530,19 @@ def build_rings(
             )
             err.rows = rows
             raise err
+    uncertain = ~certified & ~is_open
+    if k is not None and uncertain.any():
+        # The paper's fixed K, read plainly: with k=12 on 4000 i.i.d. sphere points 1816 rings
+        # were uncertain and the area came out 16% low, without a word.
+        warnings.warn(
+            f"k={k0} leaves {np.count_nonzero(uncertain)} of {n_pts} rings uncertain (a point "
+            f"beyond the {k0} nearest could still change them; they may miss triangles, and "
+            "areas come out low); k=None grows K where a ring needs it",
+            stacklevel=2,
+        )
     repairs = (
         tie * REPAIR_TIE
-        + (~certified & ~is_open) * REPAIR_UNCERTIFIED
+        + uncertain * REPAIR_UNCERTIFIED
         + conflict * REPAIR_ORIENTATION
         + voted * REPAIR_RAY_PARITY
         + on_normal * REPAIR_ON_NORMAL

@@ -85,7 +85,8 @@ def test_random_sphere_area_16k():
 def test_adaptive_k_closes_rings_fixed_k_does_not():
     points = lmm.random_sphere(4000, seed=2)
     adaptive = lmm.build_rings(points)
-    fixed = lmm.build_rings(points, k=12)
+    with pytest.warns(UserWarning, match=r"k=12 leaves \d+ of 4000 rings uncertain"):
+        fixed = lmm.build_rings(points, k=12)
     assert adaptive.closed and adaptive.stats()["uncertified"] == 0
     assert fixed.stats()["uncertified"] > 0
     err_adaptive = abs(float(lmm.area(points, adaptive)) / SPHERE_AREA - 1)

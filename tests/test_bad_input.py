@@ -595,19 +595,6 @@ def test_inside_jit_shape_errors_still_raise(cloud):
         (lambda: lmm.flat_torus(0), ValueError, "m must be in"),
         (lambda: lmm.planar_grid(1), ValueError, "m must be in"),
         (lambda: lmm.planar_grid(4, dim=1), ValueError, "dim must be in"),
-        (lambda: lmm.icosphere(0), TypeError, "nu must be a positive integer"),
-    ],
-)
-def test_example_clouds_refuse_sizes_no_function_takes(make, error, match):
-    """They had returned clouds of 1-3 points, or failed inside NumPy (IndexError)."""
-    with pytest.raises(error, match=match):
-        make()
-
-
-def test_example_generators_refuse_bad_arguments():
-    # They raised NumPy's own errors (not naming the argument), asked for terabytes, or
-    # silently took a bool for an integer or a truthy string for a flag.
-    cases = [
         (lambda: lmm.icosphere(0), ValueError, "nu must be in"),
         (lambda: lmm.icosphere(10**5), ValueError, "nu must be in"),
         (lambda: lmm.icosphere(3, return_faces="no"), TypeError, "return_faces must be True"),
@@ -623,10 +610,17 @@ def test_example_generators_refuse_bad_arguments():
         (lambda: lmm.embed(lmm.icosphere(2), 10**6), ValueError, "dim must be in"),
         (lambda: lmm.embed(lmm.icosphere(2), 5, shift=np.nan), ValueError, "shift must be"),
         (lambda: lmm.embed(np.zeros(5), 5), ValueError, "points must have shape"),
-    ]
-    for call, error, message in cases:
-        with pytest.raises(error, match=message):
-            call()
+    ],
+)
+def test_example_clouds_refuse_bad_arguments(make, error, match):
+    """They had returned clouds of 1-3 points, failed inside NumPy (IndexError, or errors
+    that did not name the argument), asked for terabytes, or silently took a bool for an
+    integer or a truthy string for a flag."""
+    with pytest.raises(error, match=match):
+        make()
+
+
+def test_example_clouds_accept_numpy_integers():
     assert lmm.icosphere(np.int64(2)).shape == (42, 3)
     assert lmm.random_sphere(10, seed=np.array(3)).shape == (10, 3)
 

@@ -232,8 +232,9 @@ class RingQuality(NamedTuple):
     Attributes:
         non_delaunay: interior ring edges ``(i, j)`` (between two real, non-degenerate
             triangles of the ring of ``i``) whose two angles opposite the edge sum to more
-            than pi: ``cot a + cot b < 0``, the weight of eq. 23 turned positive. Rings
-            rebuilt for these points would not keep such an edge.
+            than pi (by more than 1e-7 of ``1 + |cot a| + |cot b|``, beyond the ties that
+            :func:`lmm_jax.build_rings` decides): ``cot a + cot b < 0``, the weight of eq. 23
+            turned positive. A Delaunay triangulation of the moved points would flip them.
         folded: ring triangles turned more than 90 degrees against their ring, whose
             oriented plane has a negative inner product with the sum of the ring's (the
             ring has folded over itself and counts some area twice).
@@ -265,9 +266,12 @@ def _quality(points: jax.Array, rings: Rings) -> RingQuality:
     interior = q.valid & _previous(q.valid, mask) & (~first | ~rings.boundary[:, None])
     # Opposite (i, fan[t]): the angle at k of triangle t and at j of triangle t - 1.
     cot_t, cot_prev = q.cot(2), _previous(q.cot(1), mask)
-    # Cocircular neighbourhoods (grids) sum to zero up to rounding: not counted. Written as
-    # "not Delaunay" so that NaN coordinates under jit (not caught on entry) count, not pass.
-    tol = 64 * jnp.finfo(points.dtype).eps * (1 + jnp.abs(cot_t) + jnp.abs(cot_prev))
+    # Cocircular cells sum to zero up to rounding, and build_rings decides cells within its
+    # tie tolerance (1e-9) by a shared rule, not by the sign: a grid rounded to 12 decimals had
+    # 20% of its fresh ring edges counted with 64 eps here. Neither is counted. Written as "not
+    # Delaunay" so that NaN coordinates under jit (not caught on entry) count, not pass.
+    tie = max(1e-7, 64 * float(jnp.finfo(points.dtype).eps))
+    tol = tie * (1 + jnp.abs(cot_t) + jnp.abs(cot_prev))
     non_delaunay = interior & ~(cot_t + cot_prev >= -tol)
     # Oriented planes as their 2 x 2 minors (the bivector e1 ^ e2), in the scaled units of
     # _parts so that the products of four lengths stay in float32's range (signs only).
@@ -316,7 +320,8 @@ def ring_quality(points: jax.Array, rings: Rings) -> RingQuality:
 
     Returns:
         :class:`RingQuality` of ``(N,)`` int32 counts; ``non_delaunay.sum() / edges.sum()``
-        is the fraction of non-Delaunay ring edges. jit- and vmap-able; counts, so not
+        is the fraction of non-Delaunay ring edges (NaN where no edge is left to test, as in a
+        cloud collapsed to a point). jit- and vmap-able; counts, so not
         differentiable. Padded and degenerate triangles are not counted.
     """
     return _quality(_validate.kernel_points(points, rings), rings)

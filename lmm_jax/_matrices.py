@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import functools
+import numbers
 
 import jax
 import jax.numpy as jnp
@@ -48,7 +49,9 @@ class RingMatrix:
             the inverse square of the short edge: on 1500 i.i.d. ellipsoid points (the closest
             pair 0.3% of the spacing apart) the gradient of ``x^T S x`` was 7.6% off float64's
             in norm and that of lambda_1 23% (4.4 times too large at the worst point); now
-            3e-5 and 4e-5.
+            3e-5 and 4e-5. Products then do not read ``diagonal``. Being static, it is part of
+            the pytree's structure: ``S`` and ``S + M`` are of different structures for
+            ``lax.cond`` or a ``lax.scan`` carry (use ``S + 0.0 * M`` for the one).
     """
 
     diagonal: jax.Array
@@ -82,12 +85,20 @@ class RingMatrix:
         # Checked: another leading size would broadcast against the diagonal, and the gathers
         # of the off-diagonal clamp their indices (a wrong result, not an error).
         # A product passes NaN on, so x's values are not inspected (a host sync per product).
-        if isinstance(x, RingMatrix):
+        if isinstance(x, (RingMatrix, jsparse.JAXSparse)) or sp.issparse(x):
             raise TypeError(
-                "a RingMatrix multiplies arrays only, not another RingMatrix (the product "
-                "leaves the ring pattern): convert both, e.g. a.to_scipy() @ b.to_scipy(), or "
-                "apply them in turn, a @ (b @ x)"
+                "a RingMatrix multiplies dense arrays only, not sparse matrices (the product "
+                "leaves the ring pattern; a BCOO was read entry by entry, for minutes): convert "
+                "both, e.g. a.to_scipy() @ b.to_scipy(), or apply them in turn, a @ (b @ x)"
             )
+        if isinstance(x, np.ndarray) and x.dtype.kind == "f":  # host data: a check costs no sync
+            largest = float(jnp.finfo(self.diagonal.dtype).max)
+            if np.max(np.abs(x), initial=0.0, where=np.isfinite(x)) > largest:
+                raise ValueError(
+                    f"x has values beyond the matrix's dtype {self.diagonal.dtype} (at most "
+                    f"{largest:.3g}), which the cast would make inf; rescale x (the product is "
+                    "linear in it)"
+                )
         x = _validate.point_field("x", x, self.shape[0], self.diagonal.dtype, finite=False)
         d = self.diagonal.reshape(self.diagonal.shape + (1,) * (x.ndim - 1))
         if self.offdiag is None:
@@ -150,6 +161,12 @@ class RingMatrix:
             off = self.offdiag + other.offdiag
         zero = self.zero_row_sums and other.zero_row_sums
         return RingMatrix(self.diagonal + other.diagonal, off, self.columns, zero)
+
+    def __radd__(self, other) -> RingMatrix:
+        """``0 + A``, so that ``sum([S, M])`` works."""
+        if isinstance(other, numbers.Number) and other == 0:
+            return self
+        return NotImplemented
 
     def __sub__(self, other: RingMatrix) -> RingMatrix:
         """``A - B`` on the same rings."""

@@ -296,8 +296,9 @@ class Rings:
 
         Ring widths depend on the data, and every new width compiles the kernels again. When
         rings are rebuilt inside an optimisation loop, padding each build to fixed widths (at
-        least the largest expected) lets the kernels compile once. Padding is exact: padded
-        slots follow the usual convention (the row's own index, masked off). Host only.
+        least the largest expected) lets the kernels compile once. Padded slots follow the
+        usual convention (the row's own index, masked off), so results are the same, up to the
+        rounding of sums over longer rows (1-2 ulp, e.g. a stiffness diagonal). Host only.
         """
         if isinstance(self.triangles, jax.core.Tracer):
             raise TypeError(

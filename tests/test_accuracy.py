@@ -262,6 +262,15 @@ def test_ring_matrix_algebra(ico10):
         with pytest.raises(TypeError, match="c must be a real number"):
             c * s
     assert (2.0 * s - s).zero_row_sums and not (s + m).zero_row_sums
+    np.testing.assert_allclose(np.asarray(sum([s, m]).todense()), sd + md, atol=1e-14)
+    # Sparse operands were read entry by entry (minutes for a BCOO of 120 points).
+    for other in (s.to_bcoo(), s.to_scipy()):
+        with pytest.raises(TypeError, match="dense arrays only"):
+            s @ other
+    # A float64 x beyond a float32 matrix's range became inf, and the product NaN.
+    s32 = lmm.stiffness_matrix(points.astype(np.float32), rings)
+    with pytest.raises(ValueError, match="beyond the matrix's dtype float32"):
+        s32 @ np.full(len(x), 1e39)
 
 
 def test_operators_exact_on_linear_fields(plane):
@@ -340,6 +349,9 @@ def _twisted(points, turns):
         lambda: lmm.planar_grid(20),
         lambda: lmm.flat_torus(24),
         lambda: lmm.embed(lmm.icosphere(8), 10),
+        # Nearly cocircular: ties that build_rings decides by its rule (20% had been counted).
+        lambda: np.round(lmm.embed(lmm.planar_grid(20), 3, seed=1), 12),
+        lambda: lmm.embed(lmm.planar_grid(20), 3, seed=1, shift=100.0),
     ],
 )
 def test_fresh_rings_are_delaunay_and_unfolded(cloud):

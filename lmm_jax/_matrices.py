@@ -84,21 +84,14 @@ class RingMatrix:
         differentiable, jit-able."""
         # Checked: another leading size would broadcast against the diagonal, and the gathers
         # of the off-diagonal clamp their indices (a wrong result, not an error).
-        # A product passes NaN on, so x's values are not inspected (a host sync per product).
+        # A product passes NaN on, so device arrays' values are not inspected (a host sync per
+        # product); host arrays' range is (see point_field).
         if isinstance(x, (RingMatrix, jsparse.JAXSparse)) or sp.issparse(x):
             raise TypeError(
                 "a RingMatrix multiplies dense arrays only, not sparse matrices (the product "
                 "leaves the ring pattern; a BCOO was read entry by entry, for minutes): convert "
                 "both, e.g. a.to_scipy() @ b.to_scipy(), or apply them in turn, a @ (b @ x)"
             )
-        if isinstance(x, np.ndarray) and x.dtype.kind == "f":  # host data: a check costs no sync
-            largest = float(jnp.finfo(self.diagonal.dtype).max)
-            if np.max(np.abs(x), initial=0.0, where=np.isfinite(x)) > largest:
-                raise ValueError(
-                    f"x has values beyond the matrix's dtype {self.diagonal.dtype} (at most "
-                    f"{largest:.3g}), which the cast would make inf; rescale x (the product is "
-                    "linear in it)"
-                )
         x = _validate.point_field("x", x, self.shape[0], self.diagonal.dtype, finite=False)
         d = self.diagonal.reshape(self.diagonal.shape + (1,) * (x.ndim - 1))
         if self.offdiag is None:

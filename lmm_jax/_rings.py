@@ -2537,8 +2537,8 @@ def build_rings(
         # were uncertain and the area came out 16% low, without a word.
         warnings.warn(
             f"k={k0} leaves {np.count_nonzero(uncertain)} of {n_pts} rings uncertain (a point "
-            f"beyond the {k0} nearest could still change them; they may miss triangles, and "
-            "areas come out low); k=None grows K where a ring needs it",
+            f"beyond the {k0} nearest could still change them, and a ring that misses a triangle "
+            "lowers the area); k=None grows K where a ring needs it",
             stacklevel=2,
         )
     repairs = (

@@ -340,8 +340,11 @@ def point_field(name: str, values, n_points: int, dtype, *, finite: bool = True)
         raise ValueError(
             f"{name} must have one value per point, shape ({n_points}, ...), got {values.shape}"
         )
-    big = _magnitude(native(values)) if finite else None
-    if big is not None and not np.isfinite(big):
+    # Host data cost no device sync to inspect, so their range is checked even when NaN may
+    # pass (a product): the cast to float32 would make a finite value inf.
+    host = isinstance(values, np.ndarray) and values.dtype.kind == "f"
+    big = _magnitude(native(values)) if finite or host else None
+    if finite and big is not None and not np.isfinite(big):
         bad = _bad_rows(values)
         raise ValueError(
             f"{name} contains NaN or infinite values at {np.count_nonzero(bad)} points "

@@ -269,7 +269,7 @@ def test_ring_matrix_algebra(ico10):
             s @ other
     # A float64 x beyond a float32 matrix's range became inf, and the product NaN.
     s32 = lmm.stiffness_matrix(points.astype(np.float32), rings)
-    with pytest.raises(ValueError, match="beyond the matrix's dtype float32"):
+    with pytest.raises(ValueError, match="beyond the points' dtype float32"):
         s32 @ np.full(len(x), 1e39)
 
 

@@ -91,7 +91,9 @@ def test_field_scale(ellipsoid, dtype, scale):
     points, rings = ellipsoid
     p = points.astype(dtype)
     f = np.cos(2 * points[:, 0]) + points[:, 2]
-    tol = 1e-11 if dtype == np.float64 else 1e-5  # f * scale is rounded: CG's path moves
+    # f * scale is rounded, so CG's path moves: within its own tolerance (1e-10 in float64,
+    # measured 3.7e-11 at 1e160; 1e-5 in float32).
+    tol = 1e-10 if dtype == np.float64 else 1e-5
     for name, solve in {
         "poisson": lambda g: lmm.poisson(p, rings, g),
         "heat": lambda g: lmm.heat(p, rings, g, 0.05, steps=2),

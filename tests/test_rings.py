@@ -451,7 +451,8 @@ def test_repr_shows_shapes_not_entries(ico10):
     mass = lmm.mass_matrix(points, rings, lumped=True)
     j = rings.neighbors.shape[1]
     assert (
-        repr(mass) == f"RingMatrix(diagonal=float64[1002], offdiag=None, columns=int32[1002,{j}])"
+        repr(mass) == f"RingMatrix(diagonal=float64[1002], offdiag=None, columns=int32[1002,{j}], "
+        "zero_row_sums=False)"
     )
     seen = []  # traced (under jit) the arrays are tracers, with a shape and dtype all the same
     jax.jit(lambda r: seen.append(repr(r)) or r.k.sum())(rings)

@@ -699,10 +699,6 @@ def section_shapes(data_dir: Path) -> dict:
     return {"key": "real_shapes", "markdown": "\n".join(text), "raw": raw, "speed": speed_rows}
 
 
-# ------------------------------------------------------------------------------------------
-# Speed and memory
-
-
 REUSED_N = 4000
 REUSED_MOTIONS = [
     ("twist", (0.5, 1.0, 2.0, 3.0, 4.0)),
@@ -790,6 +786,10 @@ def section_reused() -> dict:
         ),
     ]
     return {"key": "reused_rings", "markdown": "\n".join(text), "raw": raw}
+
+
+# ------------------------------------------------------------------------------------------
+# Speed and memory
 
 
 def vm_hwm_mib() -> float | None:

@@ -489,7 +489,7 @@ def test_matrix_products_check_their_vector(cloud):
     with pytest.raises(TypeError, match="x must be real"):
         mass @ np.ones(300, complex)
     np.testing.assert_array_equal(mass @ np.ones(300, ">f8"), mass @ np.ones(300))
-    with pytest.raises(TypeError, match="multiplies arrays only, not another RingMatrix"):
+    with pytest.raises(TypeError, match="multiplies dense arrays only, not sparse matrices"):
         mass @ mass  # was "x must be a real floating array, got dtype object"
 
 

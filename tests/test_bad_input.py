@@ -126,6 +126,7 @@ def test_k_max_and_k_pca_checked(cloud):
             lmm.build_rings(cloud, k=12, k_max=k_max)
 
 
+@pytest.mark.filterwarnings(r"ignore:k=\d+ leaves \d+ of \d+ rings uncertain")
 def test_integer_options_accept_0d_integer_arrays(cloud):
     # A concrete 0-d JAX or NumPy integer is an integer (np.int64 was accepted, Array(12)
     # refused); floats and booleans in any form are not.

@@ -138,6 +138,7 @@ def test_cocircular_ties_are_decided_globally():
     assert np.all(np.asarray(rings.repairs) & lmm.REPAIR_TIE)
 
 
+@pytest.mark.filterwarnings(r"ignore:k=\d+ leaves \d+ of \d+ rings uncertain")
 def test_adaptive_k_grows_only_where_needed():
     points = lmm.random_sphere(3000, seed=8)
     rings = lmm.build_rings(points)
@@ -163,6 +164,7 @@ def test_a_dense_cluster_stays_closed():
     assert int(np.asarray(lmm.build_rings(points, k_max=96).k).max()) == 96  # a given cap holds
 
 
+@pytest.mark.filterwarnings(r"ignore:k=\d+ leaves \d+ of \d+ rings uncertain")
 @pytest.mark.parametrize("name", ["spot", "noisy sheet", "pancake", "hemisphere"])
 def test_adaptive_rings_equal_those_from_all_neighbours_at_once(name):
     # A certified ring cannot change with more neighbours, and the rounds that grow K offer
@@ -374,6 +376,7 @@ def test_ray_votes_tell_outside_from_inside(ico10):
     assert np.all(votes["plane"] == 0)
 
 
+@pytest.mark.filterwarnings(r"ignore:k=\d+ leaves \d+ of \d+ rings uncertain")
 def test_ray_votes_of_changed_rings_are_those_cast_in_full():
     """:class:`_RayVotes` casts again only the rays that changed rings can reach, against the
     triangles of the first call less those gone plus those added; each call must equal the

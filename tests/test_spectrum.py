@@ -378,6 +378,7 @@ def test_bad_k(ellipsoid):
         lmm.eigs(points, rings, 3, method="lobpcg")
 
 
+@pytest.mark.filterwarnings(r"ignore:k=\d+ leaves \d+ of \d+ rings uncertain")
 def test_collapsed_ring_is_named(ellipsoid):
     """A ring moved onto its centre leaves a zero row in M: SciPy raised LinAlgError ("B is
     not positive definite") or a singular factorization, and the JAX solvers NaN."""

@@ -86,12 +86,7 @@ class RingMatrix:
         # of the off-diagonal clamp their indices (a wrong result, not an error).
         # A product passes NaN on, so device arrays' values are not inspected (a host sync per
         # product); host arrays' range is (see point_field).
-        if isinstance(x, (RingMatrix, jsparse.JAXSparse)) or sp.issparse(x):
-            raise TypeError(
-                "a RingMatrix multiplies dense arrays only, not sparse matrices (the product "
-                "leaves the ring pattern; a BCOO was read entry by entry, for minutes): convert "
-                "both, e.g. a.to_scipy() @ b.to_scipy(), or apply them in turn, a @ (b @ x)"
-            )
+        _dense_only(x)
         x = _validate.point_field("x", x, self.shape[0], self.diagonal.dtype, finite=False)
         d = self.diagonal.reshape(self.diagonal.shape + (1,) * (x.ndim - 1))
         if self.offdiag is None:
@@ -106,7 +101,8 @@ class RingMatrix:
     def __rmatmul__(self, x: jax.Array) -> jax.Array:
         """``x @ A`` for ``x`` of shape ``(N,)`` or ``(..., m, N)``: ``A @ x`` along ``x``'s
         last axis, since the library's matrices are symmetric (eq. 14-15, 24-25)."""
-        if not hasattr(x, "shape") or isinstance(x, RingMatrix):
+        _dense_only(x)  # (SciPy's sparse @ A comes here)
+        if not hasattr(x, "shape"):
             x = np.asarray(x)
         if x.ndim < 2:
             return self.matvec(x)
@@ -233,6 +229,16 @@ class RingMatrix:
 
 
 jax.tree_util.register_dataclass(RingMatrix)
+
+
+def _dense_only(x) -> None:
+    """Refuse a sparse operand of a product with a :class:`RingMatrix`."""
+    if isinstance(x, (RingMatrix, jsparse.JAXSparse)) or sp.issparse(x):
+        raise TypeError(
+            "a RingMatrix multiplies dense arrays only, not sparse matrices (the product leaves "
+            "the ring pattern; a BCOO was read entry by entry, for minutes): convert both, e.g. "
+            "a.to_scipy() @ b.to_scipy(), or apply them in turn, a @ (b @ x)"
+        )
 
 
 def scatter_to_slots(values: jax.Array, rings: Rings) -> jax.Array:

@@ -267,6 +267,8 @@ def test_ring_matrix_algebra(ico10):
     for other in (s.to_bcoo(), s.to_scipy()):
         with pytest.raises(TypeError, match="dense arrays only"):
             s @ other
+    with pytest.raises(TypeError, match="dense arrays only"):
+        s.to_scipy() @ s  # SciPy defers to x @ A (it had failed inside jnp.asarray)
     # A float64 x beyond a float32 matrix's range became inf, and the product NaN.
     s32 = lmm.stiffness_matrix(points.astype(np.float32), rings)
     with pytest.raises(ValueError, match="beyond the points' dtype float32"):

@@ -167,9 +167,16 @@ def _gram_determinant(u1: tuple, u2: tuple, g11: jax.Array, g12: jax.Array) -> j
     ``area`` 7 times slower at 100k points)."""
     n = len(u1)
     if n <= 4:
-        return sum((u1[a] * u2[b] - u1[b] * u2[a]) ** 2 for a in range(n) for b in range(a + 1, n))
+        return sum(m * m for m in _minors(u1, u2))
     along = g12 / jnp.where(g11 > 0, g11, 1.0)  # guarded: a padded slot has e1 = 0
     return g11 * sum((b - along * a) ** 2 for a, b in zip(u1, u2, strict=True))
+
+
+def _minors(u1: tuple, u2: tuple) -> list:
+    """The 2 x 2 minors ``u1_a u2_b - u1_b u2_a``, ``a < b``: the bivector ``u1 ^ u2``, the
+    oriented plane of a triangle in any R^n."""
+    n = len(u1)
+    return [u1[a] * u2[b] - u1[b] * u2[a] for a in range(n) for b in range(a + 1, n)]
 
 
 @jax.jit
@@ -277,12 +284,7 @@ def _quality(points: jax.Array, rings: Rings) -> RingQuality:
     # _parts so that the products of four lengths stay in float32's range (signs only).
     inv = 1.0 / q.scale
     u1, u2 = [a * inv for a in q.e1], [b * inv for b in q.e2]
-    dim = len(u1)
-    minors = [
-        jnp.where(q.valid, u1[a] * u2[b] - u1[b] * u2[a], 0.0)
-        for a in range(dim)
-        for b in range(a + 1, dim)
-    ]
+    minors = [jnp.where(q.valid, m, 0.0) for m in _minors(u1, u2)]
     facing = sum(m * jnp.sum(m, axis=1, keepdims=True) for m in minors)
     folded = q.valid & ~(facing >= 0)
 

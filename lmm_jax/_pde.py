@@ -9,7 +9,6 @@ never an unrolled iteration.
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import warnings
 
@@ -65,9 +64,7 @@ def _in_mass_units(m: RingMatrix) -> tuple[RingMatrix, jax.Array]:
     1e7 (float64 heat from 1e59). Dividing by a power of two is exact: Poisson gives the
     same bits wherever the old form did not overflow."""
     unit = power_of_two(jnp.max(m.diagonal))
-    inv = 1.0 / unit
-    offdiag = None if m.offdiag is None else m.offdiag * inv
-    return dataclasses.replace(m, diagonal=m.diagonal * inv, offdiag=offdiag), unit
+    return (1.0 / unit) * m, unit
 
 
 def _field_scale(f: jax.Array) -> jax.Array:

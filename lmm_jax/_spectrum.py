@@ -387,8 +387,7 @@ def _pow2(exponent, dtype):
 
 def _normalised(m: RingMatrix, a) -> RingMatrix:
     """``M / 4^a``: exact, a power of two."""
-    f = _pow2(-2 * a, m.diagonal.dtype)
-    return RingMatrix(m.diagonal * f, None if m.offdiag is None else m.offdiag * f, m.columns)
+    return _pow2(-2 * a, m.diagonal.dtype) * m
 
 
 def _solve(s: RingMatrix, m: RingMatrix, k: int, method: str):

@@ -33,3 +33,16 @@ def plane():
 @pytest.fixture
 def rng():
     return np.random.default_rng(1234)
+
+
+@pytest.fixture(scope="session")
+def twist():
+    """``twist(points, turns)``: ``points`` twisted about the z axis by ``turns`` radians per
+    unit height (a motion that keeps a sphere on itself, for reused rings)."""
+
+    def twisted(points, turns):
+        c, s = np.cos(turns * points[:, 2]), np.sin(turns * points[:, 2])
+        x, y = points[:, 0], points[:, 1]
+        return np.stack([c * x - s * y, s * x + c * y, points[:, 2]], axis=1)
+
+    return twisted

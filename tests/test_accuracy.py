@@ -335,13 +335,6 @@ def test_triangle_geometry(ico10):
     np.testing.assert_allclose(np.einsum("td,td->t", hat[:, 1], e[:, 1]), 0.0, atol=1e-10)
 
 
-def _twisted(points, turns):
-    """``points`` twisted about the z axis by ``turns`` radians per unit height."""
-    c, s = np.cos(turns * points[:, 2]), np.sin(turns * points[:, 2])
-    x, y = points[:, 0], points[:, 1]
-    return np.stack([c * x - s * y, s * x + c * y, points[:, 2]], axis=1)
-
-
 @pytest.mark.parametrize(
     "cloud",
     [
@@ -368,11 +361,11 @@ def test_fresh_rings_are_delaunay_and_unfolded(cloud):
     np.testing.assert_array_equal(np.asarray(quality.edges), expected)
 
 
-def test_ring_quality_against_angles_and_normals(ellipsoid):
+def test_ring_quality_against_angles_and_normals(ellipsoid, twist):
     """Counts of a twisted ellipsoid against angles (arccos) and the normals of the ring
     triangles (cross products), ring by ring; the twist shows in both."""
     points, rings = ellipsoid
-    moved = _twisted(points, 3.0)
+    moved = twist(points, 3.0)
     quality = lmm.ring_quality(moved, rings)
     fan, mask = np.asarray(rings.fan), np.asarray(rings.triangle_mask)
     closed = ~np.asarray(rings.boundary)

@@ -149,16 +149,12 @@ def test_given_normals_move_with_the_points(reference, rng):
         assert v == pytest.approx(volume, rel=1e-6)
 
 
-def test_ring_quality_is_invariant_and_traceable(reference, rng):
+def test_ring_quality_is_invariant_and_traceable(reference, rng, twist):
     """The counts of moved rings do not change under rigid motions, scaling, an embedding in
     R^7 or float32, and are the same under jit and vmap."""
     points = reference[0]
     rings = lmm.build_rings(points)
-    c, s = np.cos(2.0 * points[:, 2]), np.sin(2.0 * points[:, 2])  # a twist about z
-    twisted = np.stack(
-        [c * points[:, 0] - s * points[:, 1], s * points[:, 0] + c * points[:, 1], points[:, 2]],
-        axis=1,
-    )
+    twisted = twist(points, 2.0)
     base = lmm.ring_quality(twisted, rings)
     assert int(base.non_delaunay.sum()) > 0.1 * int(base.edges.sum())  # measured 18%
     moved = 3.7 * twisted @ _rotation(rng).T + 1e3 * rng.standard_normal(3)
